@@ -1,0 +1,172 @@
+"""The policy's observation and action mapping, shared by training (sim) and the robot (controller).
+
+Arms are ordered by *role* inside the policy: the tomato arm first, the branch arm second; the
+role flag says which physical arm holds which role. `to_model_order` maps a 12-D role-ordered
+joint delta back to the robot model's joint order (left 0-5, right 6-11).
+
+Two layouts exist:
+- ``paper``: the paper's 30 values, per arm (6 joints, TCP position, TCP Euler angles) plus the
+  tomato and branch positions, role-ordered.
+- ``relative`` (shipped): scaled joints, TCP position and approach vector, target-minus-TCP,
+  distance, the orientation-error vector of each arm, elbow and wrist points for the collision
+  part, and the role flag. Every value is O(1) in SI units.
+
+Each layout names its three parts (tomato, branch, collision) as index lists for the
+task-decoupled network.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.kinematics import DualArmKinematics, matrix_to_rpy
+from controller.task import DEFAULT_TASK, TaskSpec, other_arm
+
+LAYOUTS = ("relative", "paper")
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Names and part indices of an observation vector."""
+
+    name: str
+    names: tuple[str, ...]
+    tomato_part: tuple[int, ...]
+    branch_part: tuple[int, ...]
+    collision_part: tuple[int, ...]
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    def fingerprint(self) -> str:
+        blob = json.dumps([self.name, self.names, self.tomato_part, self.branch_part, self.collision_part]).encode()
+        return hashlib.sha256(blob).hexdigest()
+
+
+def _vec(prefix: str, n: int) -> list[str]:
+    return [f"{prefix}[{i}]" for i in range(n)]
+
+
+def _relative_layout() -> ObservationLayout:
+    names: list[str] = []
+    parts: dict[str, list[int]] = {"t": [], "b": [], "c": []}
+
+    def add(part: str, items: list[str]) -> None:
+        idx = list(range(len(names), len(names) + len(items)))
+        names.extend(items)
+        for p in part:
+            parts[p].extend(idx)
+
+    for role, tgt in (("t", "tomato"), ("b", "branch")):
+        add(role + "c", _vec(f"{role}.q_over_pi", 6))
+        add(role + "c", _vec(f"{role}.tcp", 3))
+        add(role + "c", _vec(f"{role}.approach", 3))
+        add(role, _vec(f"{role}.{tgt}_minus_tcp", 3))
+        add(role, [f"{role}.dist"])
+        add(role, _vec(f"{role}.orient_err", 3))
+        add(role + "c", _vec(f"{role}.elbow", 3))
+        add(role + "c", _vec(f"{role}.wrist", 3))
+    add("tbc", ["role_left_is_tomato"])
+    add("c", _vec("tomato", 3))
+    add("c", _vec("branch", 3))
+    return ObservationLayout("relative", tuple(names), tuple(parts["t"]), tuple(parts["b"]), tuple(parts["c"]))
+
+
+def _paper_layout() -> ObservationLayout:
+    names: list[str] = []
+    for role in ("t", "b"):
+        names += _vec(f"{role}.q", 6) + _vec(f"{role}.tcp", 3) + _vec(f"{role}.euler", 3)
+    names += _vec("tomato", 3) + _vec("branch", 3)
+    t = tuple(range(0, 12)) + tuple(range(24, 27))
+    b = tuple(range(12, 24)) + tuple(range(27, 30))
+    c = tuple(range(0, 24))
+    return ObservationLayout("paper", tuple(names), t, b, c)
+
+
+def get_layout(name: str) -> ObservationLayout:
+    if name == "relative":
+        return _relative_layout()
+    if name == "paper":
+        return _paper_layout()
+    raise ValueError(f"unknown observation layout {name!r}; expected one of {LAYOUTS}")
+
+
+class ObservationBuilder:
+    """Builds observations from joint readings and target positions (rad, m, robot frame)."""
+
+    def __init__(self, layout: str = "relative", kin: DualArmKinematics | None = None,
+                 task: TaskSpec = DEFAULT_TASK) -> None:
+        self.layout = get_layout(layout)
+        self.kin = kin or DualArmKinematics()
+        self.task = task
+
+    def build(self, q12: np.ndarray, tomato: np.ndarray, branch: np.ndarray, tomato_arm: str) -> np.ndarray:
+        """Observation (float32) for joints `q12` (model order) and targets, with `tomato_arm` role."""
+        q12 = np.asarray(q12, dtype=float)
+        if q12.shape != (12,) or not np.all(np.isfinite(q12)):
+            raise ValueError("joint reading must be 12 finite values")
+        tomato, branch = np.asarray(tomato, float), np.asarray(branch, float)
+        if tomato.shape != (3,) or branch.shape != (3,) or not (np.all(np.isfinite(tomato)) and np.all(np.isfinite(branch))):
+            raise ValueError("targets must be finite 3-vectors")
+        if tomato_arm not in ("left", "right"):
+            raise ValueError(f"tomato_arm must be 'left' or 'right', got {tomato_arm!r}")
+        roles = (tomato_arm, other_arm(tomato_arm))
+        q = {"left": q12[:6], "right": q12[6:]}
+        if self.layout.name == "paper":
+            out = []
+            for arm in roles:
+                tcp = self.kin.tcp(arm, q[arm])
+                out += [q[arm], tcp[:3, 3], matrix_to_rpy(tcp[:3, :3])]
+            out += [tomato, branch]
+            return np.concatenate(out).astype(np.float32)
+        out = []
+        for arm, target, kind in ((roles[0], tomato, "tomato"), (roles[1], branch, "branch")):
+            frames = self.kin.link_frames(arm, q[arm])
+            flange = frames[5]
+            approach = flange[:3, 2]
+            tcp = flange[:3, 3] + self.kin.model.tool.length * approach
+            diff = target - tcp
+            dist = float(np.linalg.norm(diff))
+            if kind == "tomato":
+                err = np.cross(approach, diff / max(dist, 1e-6))  # |err| = sin(theta)
+            else:
+                err = diff - np.dot(diff, approach) * approach  # offset of the point from the line
+                err = err / 0.05
+            out += [q[arm] / math.pi, tcp, approach, diff, [dist], err, frames[2, :3, 3], frames[4, :3, 3]]
+        out += [[1.0 if tomato_arm == "left" else -1.0], tomato, branch]
+        return np.concatenate([np.ravel(v) for v in out]).astype(np.float32)
+
+    def to_model_order(self, action_role: np.ndarray, tomato_arm: str) -> np.ndarray:
+        """Role-ordered 12-D vector (tomato arm, branch arm) → model order (left, right)."""
+        a = np.asarray(action_role)
+        if tomato_arm == "left":
+            return a.copy()
+        return np.concatenate([a[6:], a[:6]])
+
+    def to_role_order(self, model_vec: np.ndarray, tomato_arm: str) -> np.ndarray:
+        """Inverse of `to_model_order` (the mapping is its own inverse)."""
+        return self.to_model_order(model_vec, tomato_arm)
+
+    def action_to_delta(self, action_role: np.ndarray, tomato_arm: str) -> np.ndarray:
+        """Policy output in [-1, 1] (role order) → joint deltas (rad, model order), bounded by Δmax."""
+        a = np.clip(np.nan_to_num(np.asarray(action_role, float), nan=0.0), -1.0, 1.0)
+        return self.to_model_order(a, tomato_arm) * self.task.dq_max
+
+    def fingerprint(self) -> dict:
+        """What a policy trained with this builder depends on."""
+        return {
+            "robot_model": self.kin.model.fingerprint(),
+            "observation_layout": self.layout.name,
+            "observation_layout_sha256": self.layout.fingerprint(),
+            "observation_size": self.layout.size,
+            "dq_max_rad": self.task.dq_max,
+            "rate_hz": self.task.rate_hz,
+            "joint_order": self.kin.model.joint_names(),
+            "action_order": "role: tomato arm j1-j6, branch arm j1-j6",
+        }

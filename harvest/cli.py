@@ -1,0 +1,213 @@
+"""`harvest`: the one command-line entry point, a thin dispatcher.
+
+Each subcommand imports its package only when it runs, so on the robot PC's torch-free install
+the operations commands work and a training command says which extra to install.
+Bad input ends with one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+def _floats(text: str, n: int, what: str) -> list[float]:
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != n:
+        raise CliError(f"{what} needs {n} comma-separated numbers, got {len(parts)}: {text!r}")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise CliError(f"{what} must be numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise CliError(f"{what} must be finite numbers, got {text!r}")
+    return vals
+
+
+def _int(text: str, what: str, minimum: int = 0) -> int:
+    try:
+        v = int(text)
+    except (TypeError, ValueError):
+        raise CliError(f"{what} must be an integer, got {text!r}") from None
+    if v < minimum:
+        raise CliError(f"{what} must be >= {minimum}, got {v}")
+    return v
+
+
+def _need_sim() -> None:
+    import importlib.util
+
+    for name in ("pybullet", "torch", "gymnasium", "stable_baselines3"):
+        if importlib.util.find_spec(name) is None:
+            raise CliError(f"this command needs the simulation extra ({name} missing): pip install '.[sim]'")
+
+
+def _write_json(obj: dict, path: str | None) -> None:
+    text = json.dumps(obj, indent=2)
+    print(text)
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(text + "\n")
+
+
+# ---------------------------------------------------------------------- commands
+def cmd_fk(args: argparse.Namespace) -> int:
+    from controller.kinematics import flange_pose_mm_deg
+
+    q = _floats(args.joints_deg, 6, "--joints-deg")
+    pos, rpy = flange_pose_mm_deg(q)
+    print(json.dumps({"position_mm": [round(float(v), 3) for v in pos], "rpy_deg": [round(float(v), 4) for v in rpy]}))
+    return 0
+
+
+def cmd_scene(args: argparse.Namespace) -> int:
+    seed = _int(args.seed, "--seed")
+    eye = _floats(args.camera_eye, 3, "--camera-eye") if args.camera_eye else None
+    target = _floats(args.camera_target, 3, "--camera-target") if args.camera_target else None
+    _need_sim()
+    from sim.camera import CameraConfig, render, write_frame
+    from sim.sampler import SceneSampler
+
+    cfg = CameraConfig()
+    if eye:
+        cfg.eye = tuple(eye)
+    if target:
+        cfg.target = tuple(target)
+    try:
+        cfg.cam_to_robot()
+    except ValueError as exc:
+        raise CliError(f"bad camera pose: {exc}") from None
+    sampler = SceneSampler()
+    scene = sampler.sample(seed)
+    frame = render(sampler.world, cfg)
+    tomato_px, branch_px = int((frame.mask == 1).sum()), int((frame.mask == 2).sum())
+    if tomato_px == 0 and branch_px == 0:
+        raise CliError(f"the camera at {cfg.eye} looking at {cfg.target} sees neither the tomato nor the branch")
+    out = Path(args.out)
+    meta = write_frame(frame, out, extra={"scene": scene.to_dict()})
+    print(json.dumps({"out": str(out), "seed": seed, "rejected": scene.rejected, "tomato_arm": scene.tomato_arm,
+                      "pixels": meta["pixels"], "files": meta["files"]}))
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    _need_sim()
+    from sim.train import TrainArgs, train
+
+    a = TrainArgs(arch=args.arch, preset=args.preset, layout=args.layout, seed=_int(args.seed, "--seed"),
+                  steps=_int(args.steps, "--steps", 1), resume=args.resume, runs=args.runs,
+                  n_envs=_int(args.n_envs, "--n-envs", 1), demos=_int(args.demos, "--demos"),
+                  eval_every=_int(args.eval_every, "--eval-every", 1),
+                  eval_episodes=_int(args.eval_episodes, "--eval-episodes", 1), robust=not args.no_robust)
+    try:
+        run = train(a)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps({"run": str(run)}))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from harvest.seeds import parse_seeds
+
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    _need_sim()
+    from sim.evaluate import evaluate
+    from sim.policies import load_policy
+    try:
+        policy, layout, label = load_policy(args.policy)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from None
+    noise = float(args.target_noise_mm)
+    if not (math.isfinite(noise) and noise >= 0):
+        raise CliError(f"--target-noise-mm must be a non-negative number, got {args.target_noise_mm}")
+    res = evaluate(policy, seeds, layout=layout, target_noise=noise / 1000.0, progress=True)
+    res["policy"] = label
+    _write_json(res, args.json)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    _need_sim()
+    from sim.demo import run_demo
+
+    episodes = _int(args.episodes, "--episodes", 1)
+    report = run_demo(episodes=episodes, out=Path(args.out), start_seed=_int(args.start_seed, "--start-seed"))
+    _write_json(report, args.json or str(Path(args.out) / "report.json"))
+    return 0
+
+
+# ---------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="harvest", description="Dual-arm tomato harvester: tools and services.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("fk", help="flange pose of one arm in its base frame (tool 0), as JAKA's kine_forward")
+    s.add_argument("--joints-deg", required=True, help="J1,J2,J3,J4,J5,J6 in degrees")
+    s.set_defaults(func=cmd_fk)
+
+    s = sub.add_parser("scene", help="sample a scene and write its RGB-D frame, mask and description")
+    s.add_argument("--seed", required=True)
+    s.add_argument("--out", required=True)
+    s.add_argument("--camera-eye", help="x,y,z of the camera in the robot frame (m)")
+    s.add_argument("--camera-target", help="x,y,z the camera looks at (m)")
+    s.set_defaults(func=cmd_scene)
+
+    s = sub.add_parser("train", help="train the SAC approach policy")
+    s.add_argument("--arch", choices=["decoupled", "mlp"], default="decoupled")
+    s.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    s.add_argument("--layout", choices=["relative", "paper"], default="relative")
+    s.add_argument("--seed", default="0")
+    s.add_argument("--steps", default="1000000")
+    s.add_argument("--resume", action="store_true")
+    s.add_argument("--runs", default="runs")
+    s.add_argument("--n-envs", default="4")
+    s.add_argument("--demos", default="300")
+    s.add_argument("--eval-every", default="20000")
+    s.add_argument("--eval-episodes", default="50")
+    s.add_argument("--no-robust", action="store_true", help="train without sensing/actuation randomisation")
+    s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("eval", help="evaluate a policy on held-out scenes")
+    s.add_argument("--policy", default="decoupled", help="decoupled | mlp | PATH (.zip or .onnx)")
+    s.add_argument("--seeds", default="1000000:500", help="START:COUNT (START >= 1,000,000)")
+    s.add_argument("--json", help="write the metrics here too")
+    s.add_argument("--target-noise-mm", default="0", type=float)
+    s.set_defaults(func=cmd_eval)
+
+    s = sub.add_parser("demo", help="the main job: harvest simulated scenes and write a report")
+    s.add_argument("--episodes", default="3")
+    s.add_argument("--start-seed", default="1000000")
+    s.add_argument("--out", default="out/demo")
+    s.add_argument("--json")
+    s.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CliError as exc:
+        print(f"harvest {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"harvest {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

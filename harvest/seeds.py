@@ -1,0 +1,30 @@
+"""Scene-seed ranges of the whole project, and parsing of "START:COUNT" ranges (no heavy imports).
+
+Training and validation scenes lie below 1,000,000; test sets and every evaluation command at
+or above it. The documented held-out set is seeds 1,000,000 … 1,000,499.
+"""
+
+from __future__ import annotations
+
+TRAIN_SEEDS = (0, 900_000)  # training scenes
+VALIDATION_SEEDS = (900_000, 1_000_000)  # periodic evaluation during training
+TEST_SEED_START = 1_000_000
+HELD_OUT = (1_000_000, 500)
+
+
+def parse_seeds(text: str, allow_training: bool = False) -> list[int]:
+    """"START:COUNT" → seeds; refuses ranges below the held-out start unless allowed."""
+    try:
+        start_s, count_s = str(text).split(":")
+        start, count = int(start_s), int(count_s)
+    except ValueError:
+        raise ValueError(f"seeds must look like START:COUNT (two integers), got {text!r}") from None
+    if count <= 0:
+        raise ValueError(f"seed count must be positive, got {count}")
+    if start < 0:
+        raise ValueError(f"seed start must be >= 0, got {start}")
+    if not allow_training and start < TEST_SEED_START:
+        raise ValueError(
+            f"evaluation seeds must be >= {TEST_SEED_START:,} (training scenes lie below); got {start}:{count}"
+        )
+    return list(range(start, start + count))

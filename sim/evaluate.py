@@ -1,0 +1,104 @@
+"""Evaluate a policy on fixed scene seeds with the metrics of method.md."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import numpy as np
+
+from harvest.seeds import parse_seeds  # noqa: F401  (re-exported)
+from sim.env import DualArmHarvestEnv, EnvConfig
+
+Policy = Callable[[np.ndarray], np.ndarray]  # observation (n,) float32 -> action (12,) in [-1, 1]
+
+
+def _pct(v: list[float]) -> dict:
+    if not v:
+        return {"median": None, "p95": None, "max": None, "mean": None}
+    a = np.asarray(v, float)
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max()),
+            "mean": float(a.mean())}
+
+
+def run_episode(env: DualArmHarvestEnv, policy: Policy, seed: int, target_noise: float = 0.0,
+                timer: list | None = None) -> dict:
+    """One episode on scene `seed`; returns its per-episode record."""
+    obs, info = env.reset(seed=seed, options={"scene_seed": seed, "target_noise": target_noise})
+    done, steps, infer = False, 0, 0.0
+    while not done:
+        t0 = time.perf_counter()
+        action = policy(obs)
+        infer += time.perf_counter() - t0
+        obs, _, term, trunc, info = env.step(action)
+        steps += 1
+        done = term or trunc
+    tr = env.trace
+    q_path = 0.0
+    zone_t = [m["theta"] for m in tr if m["zone_tomato"]]
+    zone_d = [m["d_line"] for m in tr if m["zone_branch"]]
+    ok_steps = sum(m["ok_tomato"] for m in tr if m["zone_tomato"]) + sum(m["ok_branch"] for m in tr if m["zone_branch"])
+    zone_steps = len(zone_t) + len(zone_d)
+    q_path = float(getattr(env, "joint_path", 0.0))
+    return {
+        "seed": seed,
+        "success": bool(info["is_success"]),
+        "collision": bool(info["collision"]),
+        "contacts": info["contacts"],
+        "timeout": (not term) and trunc,
+        "final_error_mm": {"tomato_arm": 1000 * info["dist_tomato"], "branch_arm": 1000 * info["dist_branch"]},
+        "theta_deg": [math.degrees(v) for v in zone_t],
+        "d_mm": [1000 * v for v in zone_d],
+        "orientation_ok_steps": int(ok_steps),
+        "zone_steps": int(zone_steps),
+        "steps": steps,
+        "joint_path_rad": q_path,
+        "inference_s": infer,
+        "tomato_arm": info["tomato_arm"],
+    }
+
+
+def summarise(records: list[dict], wall_s: float) -> dict:
+    n = len(records)
+    thetas = [v for r in records for v in r["theta_deg"]]
+    ds = [v for r in records for v in r["d_mm"]]
+    zone = sum(r["zone_steps"] for r in records)
+    return {
+        "episodes": n,
+        "success_rate": sum(r["success"] for r in records) / n,
+        "collision_rate": sum(r["collision"] for r in records) / n,
+        "timeout_rate": sum(r["timeout"] for r in records) / n,
+        "final_error_mm": {
+            "tomato_arm": _pct([r["final_error_mm"]["tomato_arm"] for r in records]),
+            "branch_arm": _pct([r["final_error_mm"]["branch_arm"] for r in records]),
+        },
+        "theta_deg": _pct(thetas),
+        "d_mm": _pct(ds),
+        "orientation_ok_fraction": (sum(r["orientation_ok_steps"] for r in records) / zone) if zone else None,
+        "steps": _pct([r["steps"] for r in records]),
+        "joint_path_rad": _pct([r["joint_path_rad"] for r in records]),
+        "inference_ms_per_episode": _pct([1000 * r["inference_s"] for r in records]),
+        "wall_s": wall_s,
+        "failed_seeds": [r["seed"] for r in records if not r["success"]][:50],
+    }
+
+
+def evaluate(policy: Policy, seeds: list[int], layout: str = "relative", target_noise: float = 0.0,
+             env: DualArmHarvestEnv | None = None, progress: bool = False) -> dict:
+    """Run `policy` deterministically on every seed (ideal simulator + optional target noise)."""
+    own = env is None
+    env = env or DualArmHarvestEnv(EnvConfig(layout=layout))
+    t0 = time.perf_counter()
+    it = seeds
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(seeds, desc="eval", unit="scene")
+    records = [run_episode(env, policy, s, target_noise) for s in it]
+    out = summarise(records, time.perf_counter() - t0)
+    out["target_noise_mm"] = 1000 * target_noise
+    out["seeds"] = f"{seeds[0]}:{len(seeds)}"
+    if own:
+        env.close()
+    return out

@@ -1,0 +1,117 @@
+"""Loading policies by name or path: shipped actors (models/*.pt), SB3 checkpoints (.zip).
+
+A shipped actor file is verified against the SHA-256 in its card (models/<name>.json) and its
+fingerprint against the current robot model and observation layout; a mismatch is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch as th
+
+from controller.observation import ObservationBuilder
+from sim.networks import PRESETS, build_actor_net
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
+SHIPPED = {"decoupled": "policy-decoupled", "mlp": "policy-mlp"}
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def save_actor(actor, path: Path, arch: str, layout: str, preset: str, extra: dict | None = None) -> None:
+    """Write only what inference needs: the mean/log-std network, its config and fingerprint."""
+    blob = {
+        "arch": arch, "layout": layout, "preset": preset,
+        "state_dict": {k: v.detach().cpu() for k, v in actor.net.state_dict().items()},
+        "fingerprint": ObservationBuilder(layout).fingerprint(),
+        "extra": extra or {},
+    }
+    th.save(blob, path)
+
+
+class TorchActorPolicy:
+    """obs (n,) float32 → deterministic action tanh(mean) (12,), from a saved actor file."""
+
+    def __init__(self, path: Path) -> None:
+        blob = th.load(path, map_location="cpu", weights_only=False)
+        if not isinstance(blob, dict) or "state_dict" not in blob or "arch" not in blob:
+            raise ValueError(f"{path} is not a policy actor file")
+        want = ObservationBuilder(blob["layout"]).fingerprint()
+        if blob.get("fingerprint") != want:
+            raise ValueError(f"{path} was trained against another robot model or observation layout; refusing it")
+        self.arch, self.layout, self.preset = blob["arch"], blob["layout"], blob["preset"]
+        self.net = build_actor_net(self.arch, self.layout, PRESETS[self.preset])
+        try:
+            self.net.load_state_dict(blob["state_dict"])
+        except RuntimeError as exc:
+            raise ValueError(f"{path}: weights do not fit a {self.arch}/{self.preset} network ({exc})") from None
+        self.net.eval()
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        with th.inference_mode():
+            mean, _ = self.net(th.as_tensor(np.asarray(obs, np.float32)[None]))
+            return th.tanh(mean)[0].numpy()
+
+
+def verify_card(path: Path) -> dict:
+    """Check `path` against the SHA-256 in its card; return the card."""
+    card_path = path.with_suffix(".json")
+    if not card_path.exists():
+        raise FileNotFoundError(f"model card {card_path} is missing; refusing {path.name}")
+    card = json.loads(card_path.read_text())
+    digest = sha256_file(path)
+    if card.get("sha256") != digest:
+        raise ValueError(f"{path.name}: SHA-256 {digest[:12]}… does not match its card ({str(card.get('sha256'))[:12]}…)")
+    return card
+
+
+def load_policy(spec: str) -> tuple[Callable[[np.ndarray], np.ndarray], str, str]:
+    """`decoupled`, `mlp`, or a path to .pt / .zip / .onnx → (policy, layout, label)."""
+    if spec in SHIPPED:
+        path = MODELS / f"{SHIPPED[spec]}.pt"
+        if not path.exists():
+            raise FileNotFoundError(f"the shipped {spec} policy {path} is missing")
+        verify_card(path)
+        pol = TorchActorPolicy(path)
+        return pol, pol.layout, f"{spec} ({path.name})"
+    path = Path(spec)
+    if not path.exists():
+        raise FileNotFoundError(f"no policy at {spec} (expected decoupled, mlp or a .pt/.zip/.onnx path)")
+    if path.suffix == ".pt":
+        if path.with_suffix(".json").exists():
+            verify_card(path)
+        pol = TorchActorPolicy(path)
+        return pol, pol.layout, str(path)
+    if path.suffix == ".zip":
+        from sim.train import load_actor
+
+        try:
+            actor, policy = load_actor(path)
+        except Exception as exc:  # SB3 raises many kinds on a foreign zip
+            raise ValueError(f"{path} is not a SAC checkpoint of this project ({exc})") from None
+        layout = getattr(actor, "layout", None)
+        if layout is None:
+            raise ValueError(f"{path} holds a policy of another architecture")
+
+        def act(obs):
+            with th.inference_mode():
+                return actor.deterministic(th.as_tensor(np.asarray(obs, np.float32)[None]))[0].numpy()
+
+        return act, layout, str(path)
+    if path.suffix == ".onnx":
+        from controller.runtime import OnnxPolicy
+
+        pol = OnnxPolicy(path)
+        return pol, pol.layout, str(path)
+    raise ValueError(f"unknown policy file type {path.suffix!r} (expected .pt, .zip or .onnx)")

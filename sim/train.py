@@ -1,0 +1,271 @@
+"""SAC training of the dual-arm approach policy (decoupled or MLP), with logs and checkpoints.
+
+Run layout (`runs/<arch>-<preset>-<layout>-s<seed>/`):
+  model.zip, replay.pkl, state.json   latest checkpoint (resumable with --resume)
+  best.zip                            best validation success so far
+  eval.csv                            one row per periodic evaluation (plot: curves.png)
+  progress.csv, events.*              SB3 training logs (CSV and TensorBoard)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sim.env import VALIDATION_SEEDS, DualArmHarvestEnv, EnvConfig, RobustConfig
+from sim.evaluate import evaluate
+from sim.networks import PRESETS, StructuredSACPolicy
+
+
+@dataclass
+class TrainArgs:
+    arch: str = "decoupled"
+    preset: str = "cpu"
+    layout: str = "relative"
+    seed: int = 0
+    steps: int = 300_000
+    resume: bool = False
+    runs: str = "runs"
+    n_envs: int = 4
+    demos: int = 300  # IK-demonstration episodes put in the replay buffer before learning
+    eval_every: int = 20_000  # env steps between validation runs
+    eval_episodes: int = 50
+    checkpoint_every: int = 10_000
+    robust: bool = True
+    learning_rate: float = 3e-4
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    gradient_steps: int = 1
+    threads: int = 1
+
+    @property
+    def run_name(self) -> str:
+        return f"{self.arch}-{self.preset}-{self.layout}-s{self.seed}"
+
+
+def _make_env(args: TrainArgs, rank: int):
+    def thunk():
+        robust = RobustConfig.training() if args.robust else RobustConfig()
+        env = DualArmHarvestEnv(EnvConfig(layout=args.layout, robust=robust))
+        env.reset(seed=args.seed * 1000 + rank)
+        return env
+
+    return thunk
+
+
+def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> int:
+    """Step an ideal env along IK demonstrations and add the transitions to the replay buffer."""
+    env = DualArmHarvestEnv(EnvConfig(layout=args.layout))
+    rng = np.random.default_rng(args.seed + 12345)
+    buf = model.replay_buffer
+    pending: list[tuple] = []
+    added = 0
+    for _ in range(n_episodes):
+        seed = int(rng.integers(0, VALIDATION_SEEDS[0]))
+        obs, _ = env.reset(seed=seed, options={"scene_seed": seed})
+        for a in env.demo_actions():
+            nobs, r, term, trunc, info = env.step(a)
+            pending.append((obs, nobs, a.astype(np.float32), r, term))
+            obs = nobs
+            if term or trunc:
+                break
+    env.close()
+    n = model.n_envs
+    for i in range(0, len(pending) - n + 1, n):
+        chunk = pending[i: i + n]
+        buf.add(
+            np.stack([c[0] for c in chunk]), np.stack([c[1] for c in chunk]), np.stack([c[2] for c in chunk]),
+            np.array([c[3] for c in chunk], dtype=np.float32), np.array([c[4] for c in chunk]),
+            [{} for _ in chunk],
+        )
+        added += n
+    return added
+
+
+class TrainMonitor(BaseCallback):
+    """Progress bar, periodic validation (eval.csv, curves.png, best.zip) and checkpoints."""
+
+    def __init__(self, args: TrainArgs, run_dir: Path, total: int) -> None:
+        super().__init__()
+        self.args, self.run_dir, self.total = args, run_dir, total
+        self.eval_env = DualArmHarvestEnv(EnvConfig(layout=args.layout))
+        self.val_seeds = list(range(VALIDATION_SEEDS[0], VALIDATION_SEEDS[0] + args.eval_episodes))
+        self.state_path = run_dir / "state.json"
+        self.state = json.loads(self.state_path.read_text()) if self.state_path.exists() else {"best": -1.0, "wall_s": 0.0}
+        self.t_start = time.time()
+        self.wall0 = self.state["wall_s"]
+        self._next_eval = self._next_ckpt = 0
+        self.bar = None
+
+    def _on_training_start(self) -> None:
+        from tqdm import tqdm
+
+        n = self.model.num_timesteps
+        self.bar = tqdm(total=self.total, initial=n, desc=self.args.run_name, unit="step", mininterval=5)
+        self._next_eval = (n // self.args.eval_every + 1) * self.args.eval_every
+        self._next_ckpt = (n // self.args.checkpoint_every + 1) * self.args.checkpoint_every
+
+    def _on_step(self) -> bool:
+        n = self.model.num_timesteps
+        self.bar.update(n - self.bar.n)
+        if n >= self._next_eval:
+            self._next_eval += self.args.eval_every
+            self._evaluate(n)
+        if n >= self._next_ckpt:
+            self._next_ckpt += self.args.checkpoint_every
+            self.checkpoint(save_buffer=(n % (5 * self.args.checkpoint_every) == 0))
+        return True
+
+    def wall(self) -> float:
+        return self.wall0 + time.time() - self.t_start
+
+    def _evaluate(self, n: int) -> None:
+        policy = self.model.policy
+        layout = self.args.layout
+
+        def act(obs):
+            with th.no_grad():
+                return policy.actor.deterministic(th.as_tensor(obs[None], dtype=th.float32))[0].numpy()
+
+        res = evaluate(act, self.val_seeds, layout=layout, env=self.eval_env)
+        row = {
+            "step": n, "wall_s": round(self.wall(), 1), "success_rate": res["success_rate"],
+            "collision_rate": res["collision_rate"], "timeout_rate": res["timeout_rate"],
+            "err_tomato_mm": res["final_error_mm"]["tomato_arm"]["median"],
+            "err_branch_mm": res["final_error_mm"]["branch_arm"]["median"],
+            "orientation_ok": res["orientation_ok_fraction"],
+        }
+        path = self.run_dir / "eval.csv"
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        for k, v in row.items():
+            if k != "step" and v is not None:
+                self.logger.record(f"eval/{k}", v)
+        self.bar.write(f"[eval] step {n}: success {row['success_rate']:.2f} collision {row['collision_rate']:.2f} "
+                       f"err {row['err_tomato_mm']:.0f}/{row['err_branch_mm']:.0f} mm")
+        if res["success_rate"] > self.state["best"]:
+            self.state["best"] = res["success_rate"]
+            self.state["best_step"] = n
+            self.model.save(self.run_dir / "best.zip")
+        plot_curves(self.run_dir)
+
+    def checkpoint(self, save_buffer: bool = True) -> None:
+        self.model.save(self.run_dir / "model.zip")
+        if save_buffer:
+            self.model.save_replay_buffer(self.run_dir / "replay.pkl")
+        self.state["wall_s"] = self.wall()
+        self.state["steps"] = self.model.num_timesteps
+        self.state["buffer_saved_at"] = self.model.num_timesteps if save_buffer else self.state.get("buffer_saved_at")
+        tmp = self.state_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.state, indent=2))
+        os.replace(tmp, self.state_path)
+
+    def _on_training_end(self) -> None:
+        if self.bar:
+            self.bar.close()
+
+
+def plot_curves(run_dir: Path) -> None:
+    """eval.csv → curves.png (success, collision and final error against steps)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = run_dir / "eval.csv"
+    if not path.exists():
+        return
+    rows = list(csv.DictReader(path.open()))
+    if not rows:
+        return
+    x = [int(r["step"]) for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax[0].plot(x, [float(r["success_rate"]) for r in rows], label="success")
+    ax[0].plot(x, [float(r["collision_rate"]) for r in rows], label="collision")
+    ax[0].set_ylim(0, 1)
+    ax[0].set_xlabel("env steps")
+    ax[0].legend()
+    ax[1].plot(x, [float(r["err_tomato_mm"] or "nan") for r in rows], label="tomato arm")
+    ax[1].plot(x, [float(r["err_branch_mm"] or "nan") for r in rows], label="branch arm")
+    ax[1].set_yscale("log")
+    ax[1].set_ylabel("median final error (mm)")
+    ax[1].set_xlabel("env steps")
+    ax[1].legend()
+    fig.suptitle(run_dir.name)
+    fig.tight_layout()
+    fig.savefig(run_dir / "curves.png", dpi=90)
+    plt.close(fig)
+
+
+def train(args: TrainArgs) -> Path:
+    """Train (or resume) one run; returns the run directory."""
+    if args.preset not in PRESETS:
+        raise ValueError(f"unknown preset {args.preset!r}; expected one of {sorted(PRESETS)}")
+    if args.arch not in ("decoupled", "mlp"):
+        raise ValueError(f"unknown architecture {args.arch!r}; expected decoupled or mlp")
+    th.set_num_threads(args.threads)
+    run_dir = Path(args.runs) / args.run_name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    venv = DummyVecEnv([_make_env(args, i) for i in range(args.n_envs)])
+    ckpt = run_dir / "model.zip"
+    if args.resume and ckpt.exists():
+        model = SAC.load(ckpt, env=venv, device="cpu")
+        saved = json.loads((run_dir / "arch.json").read_text())
+        if saved["arch"] != args.arch or saved["layout"] != args.layout or saved["preset"] != args.preset:
+            raise ValueError(f"checkpoint in {run_dir} is {saved}, not {args.arch}/{args.preset}/{args.layout}")
+        if (run_dir / "replay.pkl").exists():
+            model.load_replay_buffer(run_dir / "replay.pkl")
+        reset = False
+    elif ckpt.exists():
+        raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or remove it")
+    else:
+        model = SAC(
+            StructuredSACPolicy, venv,
+            policy_kwargs=dict(arch=args.arch, layout=args.layout, preset=args.preset, net_arch=[]),
+            learning_rate=args.learning_rate, buffer_size=args.buffer_size, batch_size=args.batch_size,
+            learning_starts=2_000, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=args.gradient_steps,
+            ent_coef="auto", target_entropy=-12.0, seed=args.seed, device="cpu", verbose=0,
+        )
+        (run_dir / "arch.json").write_text(json.dumps(
+            {"arch": args.arch, "preset": args.preset, "layout": args.layout, "seed": args.seed}, indent=2))
+        if args.demos:
+            n = fill_demos(model, args, args.demos)
+            print(f"[demos] {n} IK-demonstration transitions in the replay buffer")
+        reset = True
+    model.set_logger(configure(str(run_dir), ["csv", "tensorboard"]))
+    monitor = TrainMonitor(args, run_dir, args.steps)
+    remaining = max(0, args.steps - model.num_timesteps)
+    if remaining:
+        model.learn(total_timesteps=remaining, callback=monitor, reset_num_timesteps=reset, log_interval=10)
+    monitor.checkpoint(save_buffer=True)
+    plot_curves(run_dir)
+    venv.close()
+    return run_dir
+
+
+def load_actor(path: str | Path):
+    """Load a trained SAC zip and return its StructuredActor (eval mode)."""
+    model = SAC.load(path, device="cpu", custom_objects={"policy_class": StructuredSACPolicy})
+    actor = model.policy.actor
+    actor.eval()
+    return actor, model.policy
+
+
+def math_deg(v: float) -> float:
+    return math.degrees(v)

@@ -1,0 +1,280 @@
+"""The PyBullet harvesting world: the only module that talks to PyBullet.
+
+It owns one PyBullet client (DIRECT), builds both arms from the controller's robot model, the
+base plate, the ground and a scene's plant, and answers kinematic queries: set joints, link
+poses, named collision pairs, camera images. Bodies are known by name; no ids leave here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@contextlib.contextmanager
+def _quiet_c_output():
+    """Silence what PyBullet's C code prints to fds 1 and 2 (build time, argv[0]=, warnings)."""
+    saved = []
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        for fd in (1, 2):
+            saved.append((fd, os.dup(fd)))
+            os.dup2(devnull, fd)
+        os.close(devnull)
+    except OSError:
+        pass
+    try:
+        yield
+    finally:
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
+with _quiet_c_output():
+    import pybullet
+    from pybullet_utils.bullet_client import BulletClient
+
+from controller.robot_model import ARM_NAMES, DualArmModel, DEFAULT_MODEL
+from sim.scene import Obstacle, Scene
+from sim.urdf import LINK_NAMES, arm_urdf
+
+#: Segmentation classes of the camera's ground-truth mask.
+CLASS_BACKGROUND, CLASS_TOMATO, CLASS_BRANCH = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One colliding pair: `a` is an arm part ("left.link3"), `b` the other part, `kind` the pair class."""
+
+    a: str
+    b: str
+    kind: str  # arm-arm, arm-plant, arm-base, arm-ground, arm-tomato, arm-branch
+    distance: float  # m, negative = penetration
+
+
+def _quat_from_z(axis: np.ndarray) -> tuple[float, float, float, float]:
+    """Quaternion (x, y, z, w) rotating +z onto `axis`."""
+    z = np.array([0.0, 0.0, 1.0])
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    c = float(np.dot(z, a))
+    if c > 1 - 1e-12:
+        return (0.0, 0.0, 0.0, 1.0)
+    if c < -1 + 1e-12:
+        return (1.0, 0.0, 0.0, 0.0)
+    v = np.cross(z, a)
+    s = math.sqrt((1 + c) * 2)
+    return (v[0] / s, v[1] / s, v[2] / s, s / 2)
+
+
+class HarvestWorld:
+    """Both arms, plate, ground and (after `load_scene`) one plant, in a DIRECT PyBullet client."""
+
+    def __init__(self, model: DualArmModel = DEFAULT_MODEL) -> None:
+        self.model = model
+        with _quiet_c_output():
+            self._p = BulletClient(connection_mode=pybullet.DIRECT)
+        self._p.setPhysicsEngineParameter(enableFileCaching=0)
+        self._bodies: dict[str, int] = {}
+        self._names: dict[int, str] = {}
+        self._scene_bodies: list[str] = []
+        self._kinds: dict[str, str] = {}
+        self._arm_joint_ids = list(range(6))
+        self._build_robot()
+        self.scene: Scene | None = None
+
+    # ------------------------------------------------------------------ building
+    def _add(self, name: str, body: int, kind: str) -> None:
+        self._bodies[name] = body
+        self._names[body] = name
+        self._kinds[name] = kind
+
+    def _build_robot(self) -> None:
+        p, m = self._p, self.model
+        text = arm_urdf(m)
+        fd, path = tempfile.mkstemp(suffix=".urdf")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            for mount in m.mounts:
+                quat = p.getQuaternionFromEuler([0.0, 0.0, mount.yaw])
+                with _quiet_c_output():
+                    body = p.loadURDF(path, mount.xyz, quat, useFixedBase=True)
+                self._add(f"arm_{mount.arm}", body, "arm")
+        finally:
+            os.unlink(path)
+        he = m.plate_half_extents
+        self._add("plate", self._box(he, (0.0, 0.0, -he[2]), (0.4, 0.4, 0.45, 1)), "base")
+        self._add("ground", self._box((5.0, 5.0, 0.05), (0.0, 0.0, m.ground_z - 0.05), (0.45, 0.38, 0.3, 1)), "ground")
+        self.set_joints(m.home_dual())
+
+    def _box(self, half, pos, rgba, quat=(0, 0, 0, 1)) -> int:
+        p = self._p
+        return p.createMultiBody(
+            0, p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half),
+            p.createVisualShape(pybullet.GEOM_BOX, halfExtents=half, rgbaColor=rgba),
+            basePosition=pos, baseOrientation=quat,
+        )
+
+    def _primitive(self, o: Obstacle) -> int:
+        p = self._p
+        if o.shape == "cylinder":
+            r, length = o.size
+            col = p.createCollisionShape(pybullet.GEOM_CYLINDER, radius=r, height=length)
+            vis = p.createVisualShape(pybullet.GEOM_CYLINDER, radius=r, length=length, rgbaColor=o.rgba)
+        elif o.shape == "box":
+            col = p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=o.size)
+            vis = p.createVisualShape(pybullet.GEOM_BOX, halfExtents=o.size, rgbaColor=o.rgba)
+        elif o.shape == "sphere":
+            col = p.createCollisionShape(pybullet.GEOM_SPHERE, radius=o.size[0])
+            vis = p.createVisualShape(pybullet.GEOM_SPHERE, radius=o.size[0], rgbaColor=o.rgba)
+        else:
+            raise ValueError(f"unknown obstacle shape {o.shape!r}")
+        return p.createMultiBody(0, col, vis, basePosition=o.position, baseOrientation=o.quat)
+
+    def load_scene(self, scene: Scene, tomato_rgba=(0.85, 0.1, 0.05, 1), branch_rgba=(0.3, 0.55, 0.2, 1)) -> None:
+        """Replace the plant with `scene`'s tomato, branch and obstacles."""
+        self.clear_scene()
+        for o in scene.obstacles:
+            self._add(f"plant.{o.name}", self._primitive(o), "plant")
+            self._scene_bodies.append(f"plant.{o.name}")
+        tomato = Obstacle("tomato", "tomato", "sphere", scene.tomato_center, (0, 0, 0, 1), (scene.tomato_radius,), tomato_rgba)
+        self._add("tomato", self._primitive(tomato), "tomato")
+        mid = 0.5 * (np.array(scene.branch_start) + np.array(scene.branch_end))
+        branch = Obstacle(
+            "branch", "branch", "cylinder", tuple(mid), _quat_from_z(scene.branch_axis),
+            (scene.branch_radius, scene.branch_length), branch_rgba,
+        )
+        self._add("branch", self._primitive(branch), "branch")
+        self._scene_bodies += ["tomato", "branch"]
+        self.scene = scene
+
+    def clear_scene(self) -> None:
+        for name in self._scene_bodies:
+            body = self._bodies.pop(name)
+            self._names.pop(body)
+            self._kinds.pop(name)
+            self._p.removeBody(body)
+        self._scene_bodies = []
+        self.scene = None
+
+    def set_rgba(self, name: str, rgba) -> None:
+        """Recolour a body (all its links) by name; used for domain randomisation."""
+        body = self._bodies[name]
+        for link in range(-1, self._p.getNumJoints(body)):
+            self._p.changeVisualShape(body, link, rgbaColor=rgba)
+
+    # ------------------------------------------------------------------ state
+    def set_joints(self, q12: np.ndarray) -> None:
+        """Place both arms at `q12` (rad, model joint order) kinematically."""
+        q12 = np.asarray(q12, dtype=float)
+        if q12.shape != (12,):
+            raise ValueError(f"expected 12 joint values, got shape {q12.shape}")
+        for k, arm in enumerate(ARM_NAMES):
+            body = self._bodies[f"arm_{arm}"]
+            self._p.resetJointStatesMultiDof(
+                body, self._arm_joint_ids, [[float(v)] for v in q12[6 * k: 6 * k + 6]]
+            )
+        self._q = q12.copy()
+
+    def link_poses(self, arm: str) -> np.ndarray:
+        """World frames of links 1..6 and the tool of `arm`, shape (7, 4, 4) — for FK checks."""
+        body = self._bodies[f"arm_{arm}"]
+        out = np.zeros((7, 4, 4))
+        for i in range(7):
+            st = self._p.getLinkState(body, i, computeForwardKinematics=True)
+            pos, quat = st[4], st[5]
+            out[i, :3, :3] = np.array(self._p.getMatrixFromQuaternion(quat)).reshape(3, 3)
+            out[i, :3, 3] = pos
+            out[i, 3, 3] = 1.0
+        return out
+
+    # ------------------------------------------------------------------ collisions
+    def _part(self, body: int, link: int) -> str:
+        name = self._names[body]
+        if name.startswith("arm_"):
+            return f"{name[4:]}.{LINK_NAMES[link + 1]}"
+        return name
+
+    def collisions(self, q12: np.ndarray | None = None, margin: float = 0.0,
+                   allow_tool_targets: bool = True) -> list[Contact]:
+        """Every colliding pair at `q12` (or the current joints), closer than `margin` (m).
+
+        Pairs: arm–arm, arm–plant, arm–base plate, arm–ground, and arm–tomato / arm–branch.
+        The tool of the scene's tomato arm may touch the tomato and the tool of its branch arm
+        the branch (a gripper at its own target); any other touch of those counts.
+        """
+        if q12 is not None:
+            self.set_joints(q12)
+        p = self._p
+        p.performCollisionDetection()
+        found: dict[tuple[str, str], Contact] = {}
+        scene = self.scene
+        own = {}
+        if scene is not None and allow_tool_targets:
+            own = {f"{scene.tomato_arm}.tool": "tomato", f"{scene.branch_arm}.tool": "branch"}
+        left = self._bodies["arm_left"]
+        for arm in ARM_NAMES:
+            body = self._bodies[f"arm_{arm}"]
+            for c in p.getContactPoints(bodyA=body):
+                other, dist = c[2], c[8]
+                if dist >= margin:
+                    continue
+                if other == body:
+                    continue
+                if arm == "right" and other == left:
+                    continue  # already reported from the left arm
+                a = self._part(body, c[3])
+                b = self._part(other, c[4])
+                okind = self._kinds[self._names[other]]
+                if okind == "base" and c[3] == -1:
+                    continue  # the arm's base column stands on the plate
+                if own.get(a) == b:
+                    continue
+                kind = "arm-arm" if okind == "arm" else f"arm-{okind}"
+                key = (a, b)
+                if key not in found or dist < found[key].distance:
+                    found[key] = Contact(a, b, kind, float(dist))
+        return list(found.values())
+
+    def in_collision(self, q12: np.ndarray | None = None) -> bool:
+        return bool(self.collisions(q12))
+
+    # ------------------------------------------------------------------ camera
+    def render(self, view: list[float], proj: list[float], width: int, height: int,
+               light_direction=(0.5, 0.3, 1.0), shadow: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Render RGB (h, w, 3) uint8, the raw depth buffer (h, w) and the class mask (h, w) uint8."""
+        p = self._p
+        _, _, rgba, depth, seg = p.getCameraImage(
+            width, height, viewMatrix=view, projectionMatrix=proj,
+            renderer=pybullet.ER_TINY_RENDERER, lightDirection=list(light_direction),
+            shadow=int(shadow),
+        )
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]
+        depth = np.asarray(depth, dtype=np.float64).reshape(height, width)
+        seg = np.asarray(seg, dtype=np.int64).reshape(height, width)
+        mask = np.zeros((height, width), np.uint8)
+        if "tomato" in self._bodies:
+            mask[seg == self._bodies["tomato"]] = CLASS_TOMATO
+            mask[seg == self._bodies["branch"]] = CLASS_BRANCH
+        return rgb, depth, mask
+
+    def close(self) -> None:
+        try:
+            self._p.disconnect()
+        except pybullet.error:
+            pass
+
+    def __enter__(self) -> "HarvestWorld":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,51 @@
+"""The `harvest` CLI: JSON outputs, and one-line errors with exit status 2 on bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "harvest", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_fk_json():
+    r = run("fk", "--joints-deg=-263.40,106.91,75.55,89.83,-93.43,-13.41")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out) == {"position_mm", "rpy_deg"}
+    assert abs(out["position_mm"][1] - (-612.25)) < 1.0
+
+
+@pytest.mark.parametrize("args", [
+    ["fk", "--joints-deg=1,2,3"],
+    ["fk", "--joints-deg=1,2,3,4,5,x"],
+    ["fk", "--joints-deg=1,2,3,4,5,nan"],
+    ["scene", "--seed", "abc", "--out", "/tmp/never"],
+    ["scene", "--seed", "-4", "--out", "/tmp/never"],
+    ["eval", "--seeds", "5:10"],
+    ["eval", "--seeds", "nonsense"],
+])
+def test_bad_input_is_one_line_and_exit_2(args):
+    r = run(*args)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_scene_command_writes_a_frame(tmp_path):
+    r = run("scene", "--seed", "7", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    for name in ("color.png", "depth.png", "mask.png", "scene.json"):
+        assert (tmp_path / name).exists()
+    meta = json.loads((tmp_path / "scene.json").read_text())
+    assert meta["scene"]["seed"] == 7 and meta["intrinsics"]["width"] == 640
+
+
+def test_camera_that_sees_nothing(tmp_path):
+    r = run("scene", "--seed", "7", "--out", str(tmp_path), "--camera-target=0.6,0,4")
+    assert r.returncode == 2 and "sees neither" in r.stderr

@@ -1,0 +1,67 @@
+"""Scene sampler: deterministic, feasible, the paper's arm rule, JSON round trip."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from controller.kinematics import DualArmKinematics
+from controller.task import DEFAULT_TASK, assign_arms
+from sim.scene import Scene
+
+
+def test_same_seed_same_scene(sampler):
+    a, b = sampler.sample(21).to_dict(), sampler.sample(21).to_dict()
+    assert a == b
+    assert sampler.sample(22).to_dict() != a
+
+
+def test_scene_meets_the_method(sampler):
+    kin = DualArmKinematics()
+    arms = set()
+    for seed in range(30, 40):
+        s = sampler.sample(seed)
+        arms.add(s.tomato_arm)
+        assert s.tomato_arm == assign_arms(np.array(s.tomato_center), np.array(s.branch_point))
+        assert 0.045 <= s.tomato_radius <= 0.055 and 0.005 <= s.branch_radius <= 0.0075
+        assert 0.30 - 1e-9 <= s.branch_length <= 0.40 + 1e-9
+        assert np.degrees(np.arccos(s.branch_axis[2])) <= 20.0 + 1e-6
+        assert s.branch_point[2] > s.tomato_center[2], "the branch grasp point lies above the tomato"
+        assert s.rejected >= 0
+        q = np.array(s.goal_q)
+        targets = s.targets()
+        for k, arm in enumerate(("left", "right")):
+            t = kin.tcp(arm, q[6 * k: 6 * k + 6])
+            assert np.linalg.norm(t[:3, 3] - targets[arm]) < DEFAULT_TASK.success_radius / 10
+        assert sampler.world.collisions(q) == []
+        assert {o.kind for o in s.obstacles} >= {"stem", "string", "leaf"}
+    assert arms == {"left", "right"}
+
+
+def test_rejections_are_reported(sampler):
+    from sim.sampler import SamplerConfig, SceneSampler
+
+    # branch points near the edge of the reach: many candidates have no feasible IK goal
+    hard = SceneSampler(world=sampler.world, config=SamplerConfig(branch_x=(0.95, 1.05)))
+    rejected = [hard.sample(s).rejected for s in range(3)]
+    assert sum(rejected) > 0
+
+
+def test_scene_json_round_trip(sampler):
+    s = sampler.sample(23)
+    back = Scene.from_dict(json.loads(s.to_json()))
+    assert back.to_json() == s.to_json()
+
+
+@pytest.mark.parametrize("bad", [{"seed": 1}, [], {"tomato_center": [0, 0]}])
+def test_malformed_scene_is_refused(bad):
+    with pytest.raises(ValueError):
+        Scene.from_dict(bad)
+
+
+@pytest.mark.parametrize("seed", ["3", 1.5, -1, True])
+def test_bad_seed_is_refused(sampler, seed):
+    with pytest.raises(ValueError):
+        sampler.sample(seed)
