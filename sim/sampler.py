@@ -126,7 +126,7 @@ class SceneSampler:
 
     # ------------------------------------------------------------------ internals
     def _rng_seeds(self, q_home: np.ndarray, arm: str) -> np.ndarray:
-        r = np.random.default_rng(hash(arm) & 0xFFFF)
+        r = np.random.default_rng(0 if arm == "left" else 1)  # fixed: scenes must not depend on the process
         return q_home + r.normal(0.0, 0.6, (15, 6))
 
     def _interpolate(self, qa: np.ndarray, qb: np.ndarray) -> np.ndarray:

@@ -65,3 +65,13 @@ def test_malformed_scene_is_refused(bad):
 def test_bad_seed_is_refused(sampler, seed):
     with pytest.raises(ValueError):
         sampler.sample(seed)
+
+
+def test_scene_is_the_same_in_another_process(sampler):
+    import subprocess
+    import sys
+
+    code = "from sim.sampler import SceneSampler; print(SceneSampler().sample(24).to_json())"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == sampler.sample(24).to_json()
