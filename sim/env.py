@@ -50,6 +50,7 @@ class EnvConfig:
     seed_range: tuple[int, int] = TRAIN_SEEDS
     robust: RobustConfig = field(default_factory=RobustConfig)
     w_dist: float = 1.0  # per m of summed distance, per step
+    w_progress: float = 10.0  # per m of summed distance gained this step (potential-based shaping)
     w_theta: float = 0.5  # per unit of theta/pi, per step
     w_line: float = 0.5  # per unit of min(d / 5 cm, 1), per step
     w_violation: float = 1.0  # per arm and step spent violating its constraint in the zone
@@ -122,7 +123,9 @@ class DualArmHarvestEnv(gym.Env):
         self._metrics = m
         self.trace.append(m)
         cfg, task = self.cfg, self.task
-        reward = -cfg.w_dist * (m["dist_tomato"] + m["dist_branch"])
+        prev = self.trace[-2]
+        progress = (prev["dist_tomato"] + prev["dist_branch"]) - (m["dist_tomato"] + m["dist_branch"])
+        reward = cfg.w_progress * progress - cfg.w_dist * (m["dist_tomato"] + m["dist_branch"])
         if m["dist_tomato"] > task.success_radius:
             reward -= cfg.w_theta * m["theta"] / math.pi
         if m["dist_branch"] > task.success_radius:

@@ -35,7 +35,7 @@ PRESETS = {
     # the paper's sizes (one update costs ~0.3 s on the 2-core CI machine)
     "paper": Preset(512, 1024, 1536, (1024, 1024), (1536, 1024)),
     # trains here in hours; the MLP widths are chosen for a parameter count close to the decoupled nets
-    "cpu": Preset(128, 256, 256, (384, 384), (352, 352)),
+    "cpu": Preset(96, 192, 192, (320, 320), (272, 272)),
 }
 
 
