@@ -29,11 +29,11 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def save_actor(actor, path: Path, arch: str, layout: str, preset: str, extra: dict | None = None) -> None:
-    """Write only what inference needs: the mean/log-std network, its config and fingerprint."""
+def save_actor(net, path: Path, arch: str, layout: str, preset: str, extra: dict | None = None) -> None:
+    """Write only what inference needs: the mean/log-std network (`actor.net`), its config and fingerprint."""
     blob = {
         "arch": arch, "layout": layout, "preset": preset,
-        "state_dict": {k: v.detach().cpu() for k, v in actor.net.state_dict().items()},
+        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
         "fingerprint": ObservationBuilder(layout).fingerprint(),
         "extra": extra or {},
     }
