@@ -1,0 +1,1 @@
+"""End-effectors (branch gripper, tomato gripper) on a CAN bus: DBC messages, bus wrapper, client."""

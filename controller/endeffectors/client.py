@@ -1,0 +1,161 @@
+"""The controller's end-effector client: commands, status tracking, heartbeat supervision (SI inside).
+
+A python-can Notifier delivers frames to `_on_message` on its own thread; the state of each
+gripper is kept with timestamps (time.monotonic). A node whose heartbeat is older than
+`heartbeat_timeout` is reported lost.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from controller.endeffectors.bus import BusConfig, Codec, open_bus
+
+log = logging.getLogger("controller.endeffectors")
+
+
+class GripperError(RuntimeError):
+    """A gripper did not do what it was told: fault, stall, time-out or lost node."""
+
+
+@dataclass
+class GripperState:
+    state: str = "UNKNOWN"
+    object: bool = False
+    width: float = 0.0  # m
+    force: float = 0.0  # N
+    seq_echo: int = -1
+    fault: str = "NONE"
+    status_stamp: float = 0.0
+    heartbeat_stamp: float = 0.0
+    heartbeats: int = 0
+    history: list = field(default_factory=list)
+
+
+class EndEffectorClient:
+    """Both grippers on one bus."""
+
+    def __init__(self, bus_config: BusConfig | None = None, bus: can.BusABC | None = None,
+                 heartbeat_timeout: float = 0.35) -> None:
+        self.codec = Codec()
+        self.bus = bus or open_bus(bus_config or BusConfig())
+        self._own_bus = bus is None
+        self.heartbeat_timeout = heartbeat_timeout
+        self.grippers = {"branch": GripperState(), "tomato": GripperState()}
+        self._lock = threading.Condition()
+        self._seq = 0
+        self.bad_frames = 0
+        self.notifier = can.Notifier(self.bus, [self], timeout=0.05)
+
+    # can.Listener protocol
+    def __call__(self, msg: can.Message) -> None:
+        self.on_message_received(msg)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        try:
+            decoded = self.codec.decode(msg)
+        except ValueError:
+            self.bad_frames += 1
+            return
+        if decoded is None:
+            return
+        node, kind, sig = decoded
+        now = time.monotonic()
+        with self._lock:
+            g = self.grippers[node]
+            if kind == "STATUS":
+                g.state, g.object = sig["State"], bool(sig["Object"])
+                g.width, g.force, g.seq_echo = sig["Width"] / 1000.0, float(sig["Force"]), int(sig["SeqEcho"])
+                g.status_stamp = now
+            elif kind == "HEARTBEAT":
+                g.heartbeat_stamp, g.heartbeats = now, g.heartbeats + 1
+            elif kind == "FAULT":
+                g.fault = sig["Code"]
+                log.warning("%s gripper fault: %s (detail %s)", node, sig["Code"], sig["Detail"])
+            self._lock.notify_all()
+
+    def on_error(self, exc: Exception) -> None:  # keeps the Notifier thread alive
+        log.error("CAN receive error: %s", exc)
+
+    def stop(self) -> None:
+        pass
+
+    # ------------------------------------------------------------------ queries
+    def alive(self, node: str) -> bool:
+        g = self.grippers[node]
+        return g.heartbeat_stamp > 0 and time.monotonic() - g.heartbeat_stamp < self.heartbeat_timeout
+
+    def state(self, node: str) -> GripperState:
+        with self._lock:
+            g = self.grippers[node]
+            return GripperState(g.state, g.object, g.width, g.force, g.seq_echo, g.fault, g.status_stamp,
+                                g.heartbeat_stamp, g.heartbeats)
+
+    def wait_alive(self, timeout: float = 1.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if all(self.alive(n) for n in self.grippers):
+                return
+            time.sleep(0.01)
+        lost = [n for n in self.grippers if not self.alive(n)]
+        raise GripperError(f"no heartbeat from the {' and '.join(lost)} gripper")
+
+    # ------------------------------------------------------------------ commands
+    def send(self, node: str, command: str, force_pct: int = 50) -> int:
+        with self._lock:
+            self._seq = (self._seq + 1) % 256
+            seq = self._seq
+        msg = self.codec.encode(node, "CMD", Command=command, ForcePct=int(force_pct), Seq=seq)
+        try:
+            self.bus.send(msg, timeout=0.1)
+        except can.CanError as exc:
+            raise GripperError(f"{node} gripper: cannot send {command}: {exc}") from None
+        return seq
+
+    def execute(self, node: str, command: str, done: set[str], timeout: float, force_pct: int = 50) -> GripperState:
+        """Send `command` and wait until the gripper reports one of `done` for it; GripperError otherwise."""
+        if not self.alive(node):
+            raise GripperError(f"{node} gripper: node lost (no heartbeat for {self.heartbeat_timeout:.2f} s)")
+        seq = self.send(node, command, force_pct)
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while True:
+                g = self.grippers[node]
+                if g.seq_echo == seq and g.state in done:
+                    return self.state(node)
+                if g.seq_echo == seq and g.state == "FAULT":
+                    raise GripperError(f"{node} gripper: {command} failed with fault {g.fault}")
+                if not self.alive(node):
+                    raise GripperError(f"{node} gripper: node lost during {command}")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise GripperError(f"{node} gripper: {command} not done within {timeout:.1f} s (state {g.state})")
+                self._lock.wait(min(left, 0.05))
+
+    def close_on_object(self, node: str, timeout: float = 2.0, force_pct: int = 40) -> GripperState:
+        s = self.execute(node, "CLOSE", {"HOLDING", "CLOSED_EMPTY"}, timeout, force_pct)
+        if s.state != "HOLDING":
+            raise GripperError(f"{node} gripper closed on nothing")
+        return s
+
+    def open(self, node: str, timeout: float = 2.0) -> GripperState:
+        return self.execute(node, "OPEN", {"OPEN"}, timeout)
+
+    def detach(self, timeout: float = 3.0) -> GripperState:
+        return self.execute("tomato", "DETACH", {"DETACHED"}, timeout)
+
+    def reset(self, node: str, timeout: float = 1.0) -> GripperState:
+        s = self.execute(node, "RESET", {"OPEN", "HOLDING", "CLOSED_EMPTY"}, timeout)
+        with self._lock:
+            self.grippers[node].fault = "NONE"
+        return s
+
+    def close(self) -> None:
+        self.notifier.stop(timeout=1.0)
+        if self._own_bus:
+            self.bus.shutdown()
