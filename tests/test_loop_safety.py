@@ -1,0 +1,154 @@
+"""Safety guard, smoother and the real-time loop (with an injectable clock where timing matters)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controller.loop import RealtimeLoop
+from controller.robot_model import DEFAULT_MODEL
+from controller.safety import Inputs, SafetyGuard, SafetyLimits, Status
+from controller.smoothing import Smoother
+
+HOME = DEFAULT_MODEL.home_dual()
+
+
+def fresh(dq, **kw):
+    base = dict(q_meas=HOME, dq=dq, state_age=0.01, perception_age=0.1, policy_age=0.01)
+    base.update(kw)
+    return Inputs(**base)
+
+
+def test_ok_and_step_bound_keeps_direction():
+    g = SafetyGuard()
+    dq = np.zeros(12)
+    dq[0], dq[3] = math.radians(4.0), math.radians(-2.0)
+    q, s = g.check(fresh(dq))
+    assert s is Status.JOINT_BOUND
+    step = q - HOME
+    assert abs(step).max() == pytest.approx(math.radians(1.0))
+    assert step[3] / step[0] == pytest.approx(-0.5)
+
+
+@pytest.mark.parametrize("kw,cause", [
+    ({"dq": np.full(12, np.nan)}, Status.HALT_INVALID),
+    ({"dq": None}, Status.HALT_STALE_POLICY),
+    ({"policy_age": 0.5}, Status.HALT_STALE_POLICY),
+    ({"state_age": 0.5}, Status.HALT_STALE_STATE),
+    ({"perception_age": 5.0}, Status.HALT_STALE_PERCEPTION),
+    ({"estop": True}, Status.HALT_ESTOP),
+    ({"protective_stop": True}, Status.HALT_PROTECTIVE_STOP),
+    ({"link_ok": False}, Status.HALT_LINK_LOST),
+])
+def test_each_halt_has_its_one_cause_and_latches(kw, cause):
+    g = SafetyGuard()
+    args = {"dq": np.zeros(12)}
+    args.update(kw)
+    q, s = g.check(fresh(**args))
+    assert s is cause and s.is_halt
+    np.testing.assert_array_equal(q, HOME)
+    # a later, different problem does not change the cause; a clean cycle does not clear it
+    _, s2 = g.check(fresh(np.zeros(12), estop=True))
+    _, s3 = g.check(fresh(np.zeros(12)))
+    assert s2 is cause and s3 is cause
+    g.reset()
+    g.seed(HOME)
+    assert g.check(fresh(np.zeros(12)))[1] is Status.OK
+
+
+def test_tracking_error_halts():
+    g = SafetyGuard()
+    g.seed(HOME)
+    far = HOME.copy()
+    far[2] += 0.2
+    assert g.check(fresh(np.zeros(12), q_meas=far))[1] is Status.HALT_TRACKING
+
+
+def test_joint_limit_margin():
+    g = SafetyGuard(SafetyLimits(limit_margin=math.radians(2)))
+    q = HOME.copy()
+    q[1] = DEFAULT_MODEL.arm.upper[1] - math.radians(2.5)
+    g.seed(q)
+    dq = np.zeros(12)
+    dq[1] = math.radians(1.0)
+    out, s = g.check(fresh(dq, q_meas=q))
+    assert s is Status.JOINT_LIMIT
+    assert out[1] <= DEFAULT_MODEL.arm.upper[1] - math.radians(2) + 1e-12
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=12, max_size=12))
+def test_guard_output_is_always_within_limits(values):
+    g = SafetyGuard()
+    q, s = g.check(fresh(np.array(values)))
+    assert np.all(np.isfinite(q))
+    assert np.abs(q - HOME).max() <= math.radians(1.0) + 1e-12
+    assert np.all(q >= g.lower - 1e-12) and np.all(q <= g.upper + 1e-12)
+    if not np.all(np.isfinite(values)):
+        assert s is Status.HALT_INVALID
+
+
+def test_smoother_is_jerk_limited_and_halts_without_a_velocity_step():
+    sm = Smoother(HOME)
+    target = HOME + math.radians(20)
+    vel = []
+    for _ in range(20):
+        sm.step(target)
+        vel.append(sm.velocity.copy())
+    assert np.abs(vel[-1]).max() > 0
+    for _ in range(40):
+        sm.halt()
+        vel.append(sm.velocity.copy())
+    assert sm.stopped
+    dv = np.abs(np.diff(np.array(vel), axis=0)).max()
+    assert dv <= math.radians(300) / 30 + 1e-9  # velocity changes by at most a_max per period
+
+
+def test_smoother_lag_is_a_few_cycles():
+    sm = Smoother(np.zeros(1))
+    n = 0
+    while abs(sm.step(np.array([math.radians(1.0)]))[0] - math.radians(1.0)) > 1e-4 and n < 100:
+        n += 1
+    assert n <= 6
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+    def sleep(self, dt):
+        self.t += dt
+
+
+def test_loop_keeps_absolute_deadlines_and_skips_overruns():
+    clock = FakeClock()
+    loop = RealtimeLoop(30.0, clock=clock, sleep=clock.sleep)
+    starts = []
+
+    def cycle(timer):
+        starts.append(clock.t)
+        with timer.phase("infer"):
+            clock.t += 0.080 if len(starts) == 5 else 0.002  # one cycle overruns by > 2 periods
+        return len(starts) < 20
+
+    stats = loop.run(cycle)
+    p = 1 / 30
+    assert stats.missed_cycles == 2
+    assert all(abs(((s - 100.0) / p) - round((s - 100.0) / p)) < 1e-6 for s in starts), "on the grid"
+    assert all(b - a >= p - 1e-9 for a, b in zip(starts, starts[1:])), "never a burst"
+    assert stats.cycles == 20 and "infer" in loop.timer.stats()
+
+
+def test_loop_real_clock_has_small_lateness():
+    loop = RealtimeLoop(100.0)
+    stats = loop.run(lambda t: None, max_cycles=30, realtime=True)
+    r = stats.report()
+    assert r["cycles"] == 30 and r["wake_lateness_ms"]["p50"] < 5.0
+    assert "sched_fifo" in r["realtime"]
