@@ -36,6 +36,22 @@ class TaskSpec:
 
 DEFAULT_TASK = TaskSpec()
 
+#: The branch grasp point lies on the branch axis this far (m) above the top of the tomato,
+#: measured from the tomato centre's projection onto the axis. Scene sampler and perception share it.
+GRASP_ABOVE_TOMATO = 0.12
+
+
+def branch_grasp_point(tomato_center: np.ndarray, tomato_radius: float, axis_point: np.ndarray,
+                       axis_dir: np.ndarray) -> np.ndarray:
+    """The grasp point on the branch axis (m): above the tomato by GRASP_ABOVE_TOMATO + radius."""
+    a = np.asarray(axis_dir, float)
+    a = a / np.linalg.norm(a)
+    if a[2] < 0:
+        a = -a  # "above" = towards +z
+    p0 = np.asarray(axis_point, float)
+    foot = p0 + np.dot(np.asarray(tomato_center, float) - p0, a) * a
+    return foot + (GRASP_ABOVE_TOMATO + tomato_radius) * a
+
 
 def assign_arms(tomato: np.ndarray, branch: np.ndarray) -> str:
     """The paper's rule, from the robot's own view (x forward, +y left).

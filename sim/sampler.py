@@ -15,7 +15,7 @@ import numpy as np
 
 from controller.kinematics import DualArmKinematics
 from controller.robot_model import DualArmModel, DEFAULT_MODEL
-from controller.task import DEFAULT_TASK, TaskSpec, assign_arms, other_arm
+from controller.task import DEFAULT_TASK, GRASP_ABOVE_TOMATO, TaskSpec, assign_arms, other_arm
 from sim.scene import Obstacle, Scene
 from sim.world import HarvestWorld, _quat_from_z
 
@@ -33,7 +33,6 @@ class SamplerConfig:
     branch_length: tuple[float, float] = (0.30, 0.40)
     branch_radius: tuple[float, float] = (0.005, 0.0075)
     tomato_radius: tuple[float, float] = (0.045, 0.055)
-    tomato_drop: tuple[float, float] = (0.10, 0.15)  # from grasp point down to the tomato top
     tomato_gap: tuple[float, float] = (0.015, 0.04)  # lateral gap between tomato and branch
     approach_pitch: tuple[float, float] = (0.0, math.radians(15.0))  # downward tilt of approaches
     leaves: tuple[int, int] = (2, 4)
@@ -150,7 +149,7 @@ class SceneSampler:
         side = 1.0 if rng.uniform() < 0.5 else -1.0
         lateral = np.array([0.0, 1.0, 0.0]) - axis[1] * axis
         lateral /= np.linalg.norm(lateral)
-        hang = point - (u(c.tomato_drop) + t_radius) * axis
+        hang = point - (GRASP_ABOVE_TOMATO + t_radius) * axis
         tomato = hang + side * (t_radius + b_radius + u(c.tomato_gap)) * lateral
         tomato_arm = assign_arms(tomato, point)
         branch_arm = other_arm(tomato_arm)

@@ -1,0 +1,269 @@
+"""3-D localisation of the tomato and the branch grasp point from a class mask and depth (no torch).
+
+masked depth → point cloud (camera frame) → robot frame through the camera extrinsic →
+cleaning (voxel down-sampling, statistical outliers, DBSCAN clusters, Open3D) →
+tomato: RANSAC + geometric least-squares sphere fit (the camera sees only the front half; a
+centroid would sit ~2r/3 too close) → branch: RANSAC line on the branch points near the chosen
+tomato, refined by a fixed-radius circle fit across the axis (the visible surface is offset from
+the axis), and the grasp point `controller.task.branch_grasp_point` above the tomato.
+
+Several tomatoes in view: the candidate with the most inlier points wins (the largest, least
+occluded fruit), ties to the nearest. Every result has a confidence; a poor fit is
+`NoTarget(reason)`, never a guess.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller.camera_model import Intrinsics, backproject
+from controller.task import branch_grasp_point
+
+CLASS_TOMATO, CLASS_BRANCH = 1, 2
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    voxel: float = 0.003  # m
+    outlier_neighbors: int = 16
+    outlier_std: float = 2.0
+    cluster_eps: float = 0.012  # m
+    cluster_min_points: int = 15
+    tomato_radius: tuple[float, float] = (0.035, 0.070)  # m, plausible radii
+    sphere_inlier: float = 0.003  # m
+    min_tomato_points: int = 40
+    max_sphere_rms: float = 0.004  # m
+    branch_radius: float = 0.00625  # m, prior (Ø 10-15 mm)
+    branch_search: float = 0.30  # m around the tomato
+    line_inlier: float = 0.006  # m from the RANSAC line
+    min_branch_points: int = 25
+    min_range: float = 0.15  # m, depth window of the camera
+    max_range: float = 2.0
+    ransac_iters: int = 200
+    seed: int = 0
+
+
+@dataclass
+class Target:
+    """Where to grasp (m, robot frame), with fit quality."""
+
+    tomato_center: np.ndarray
+    tomato_radius: float
+    branch_point: np.ndarray
+    branch_axis: np.ndarray
+    confidence: float
+    details: dict = field(default_factory=dict)
+
+
+@dataclass
+class NoTarget:
+    reason: str
+
+
+def _validate(depth: np.ndarray, mask: np.ndarray, intr: Intrinsics) -> str | None:
+    if not isinstance(depth, np.ndarray) or not isinstance(mask, np.ndarray):
+        return "depth and mask must be arrays"
+    if depth.ndim != 2 or mask.shape != depth.shape:
+        return f"depth {getattr(depth, 'shape', None)} and mask {getattr(mask, 'shape', None)} must be the same 2-D size"
+    if depth.shape != (intr.height, intr.width):
+        return f"frame is {depth.shape[1]}x{depth.shape[0]}, the camera is {intr.width}x{intr.height}"
+    if depth.dtype not in (np.uint16, np.float32, np.float64):
+        return f"depth dtype {depth.dtype} is not uint16 mm or float m"
+    if not np.issubdtype(mask.dtype, np.integer):
+        return f"mask dtype {mask.dtype} is not an integer class map"
+    return None
+
+
+def depth_in_metres(depth: np.ndarray) -> np.ndarray:
+    """uint16 mm → float m; float stays m. Non-finite and non-positive values become 0 (no return)."""
+    d = depth.astype(np.float64) / 1000.0 if depth.dtype == np.uint16 else depth.astype(np.float64)
+    d[~np.isfinite(d) | (d <= 0)] = 0.0
+    return d
+
+
+def _to_robot(points: np.ndarray, cam_to_robot: np.ndarray) -> np.ndarray:
+    return points @ cam_to_robot[:3, :3].T + cam_to_robot[:3, 3]
+
+
+def _clean(points: np.ndarray, cfg: PerceptionConfig) -> list[np.ndarray]:
+    """Down-sample, drop statistical outliers and split into DBSCAN clusters (largest first)."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc = pc.voxel_down_sample(cfg.voxel)
+    if len(pc.points) >= cfg.outlier_neighbors + 1:
+        pc, _ = pc.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std)
+    pts = np.asarray(pc.points)
+    if len(pts) < cfg.cluster_min_points:
+        return []
+    labels = np.asarray(pc.cluster_dbscan(cfg.cluster_eps, cfg.cluster_min_points))
+    clusters = [pts[labels == k] for k in range(labels.max() + 1)] if labels.size and labels.max() >= 0 else []
+    return sorted(clusters, key=len, reverse=True)
+
+
+def fit_sphere_algebraic(p: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least squares of |p|² = 2 p·c + k; r = sqrt(k + |c|²)."""
+    a = np.hstack([2 * p, np.ones((len(p), 1))])
+    b = np.sum(p * p, axis=1)
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    c = sol[:3]
+    return c, float(np.sqrt(max(sol[3] + c @ c, 0.0)))
+
+
+def fit_sphere_geometric(p: np.ndarray, c: np.ndarray, r: float, iters: int = 15) -> tuple[np.ndarray, float, float]:
+    """Gauss-Newton on Σ(|p − c| − r)²; returns centre, radius and rms residual (m)."""
+    x = np.append(c, r)
+    for _ in range(iters):
+        d = p - x[:3]
+        n = np.linalg.norm(d, axis=1)
+        n = np.maximum(n, 1e-9)
+        res = n - x[3]
+        jac = np.hstack([-d / n[:, None], -np.ones((len(p), 1))])
+        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+        x += step
+        if np.abs(step).max() < 1e-7:
+            break
+    res = np.linalg.norm(p - x[:3], axis=1) - x[3]
+    return x[:3], float(x[3]), float(np.sqrt(np.mean(res**2)))
+
+
+def fit_tomato(points: np.ndarray, cfg: PerceptionConfig, rng: np.random.Generator) -> dict | None:
+    """RANSAC sphere (4-point algebraic fits) then a geometric refinement on the inliers."""
+    n = len(points)
+    if n < cfg.min_tomato_points:
+        return None
+    best, best_in = None, None
+    lo, hi = cfg.tomato_radius
+    for _ in range(cfg.ransac_iters):
+        idx = rng.choice(n, 4, replace=False)
+        try:
+            c, r = fit_sphere_algebraic(points[idx])
+        except np.linalg.LinAlgError:
+            continue
+        if not (lo <= r <= hi):
+            continue
+        inl = np.abs(np.linalg.norm(points - c, axis=1) - r) < cfg.sphere_inlier
+        if best_in is None or inl.sum() > best_in.sum():
+            best, best_in = (c, r), inl
+    if best is None or best_in.sum() < cfg.min_tomato_points:
+        return None
+    c, r = fit_sphere_algebraic(points[best_in])
+    c, r, rms = fit_sphere_geometric(points[best_in], c, r)
+    if not (lo <= r <= hi):
+        return None
+    return {"center": c, "radius": r, "rms": rms, "inliers": int(best_in.sum()), "points": n}
+
+
+def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConfig,
+                    rng: np.random.Generator) -> dict | None:
+    """RANSAC line, PCA on the inliers, then the axis moved off the visible surface by a circle fit."""
+    n = len(points)
+    if n < cfg.min_branch_points:
+        return None
+    best_in = None
+    for _ in range(cfg.ransac_iters):
+        i, j = rng.choice(n, 2, replace=False)
+        d = points[j] - points[i]
+        if np.linalg.norm(d) < 0.02:
+            continue
+        d /= np.linalg.norm(d)
+        v = points - points[i]
+        dist = np.linalg.norm(v - np.outer(v @ d, d), axis=1)
+        inl = dist < cfg.line_inlier
+        if best_in is None or inl.sum() > best_in.sum():
+            best_in = inl
+    if best_in is None or best_in.sum() < cfg.min_branch_points:
+        return None
+    p = points[best_in]
+    mean = p.mean(axis=0)
+    _, s, vt = np.linalg.svd(p - mean, full_matrices=False)
+    axis = vt[0] / np.linalg.norm(vt[0])
+    if axis[2] < 0:
+        axis = -axis
+    # circle of known radius across the axis: start behind the visible surface, away from the camera
+    u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(axis, u)
+    q = np.stack([(p - mean) @ u, (p - mean) @ w], axis=1)
+    away = mean - cam_pos
+    away = away - (away @ axis) * axis
+    away /= max(np.linalg.norm(away), 1e-9)
+    c = np.array([away @ u, away @ w]) * cfg.branch_radius * 0.64  # half-arc centroid sits 2r/π in front
+    r = cfg.branch_radius
+    for _ in range(10):
+        dq = q - c
+        nrm = np.maximum(np.linalg.norm(dq, axis=1), 1e-9)
+        res = nrm - r
+        jac = -dq / nrm[:, None]
+        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+        c += np.clip(step, -r, r)
+        if np.abs(step).max() < 1e-7:
+            break
+    if np.linalg.norm(c) > 3 * r:
+        c = c / np.linalg.norm(c) * 3 * r  # a thin, noisy arc cannot move the axis further than this
+    point = mean + c[0] * u + c[1] * w
+    along = (p - mean) @ axis
+    extent = float(along.max() - along.min())
+    return {"point": point, "axis": axis, "inliers": int(best_in.sum()), "points": n, "length": extent,
+            "linearity": float(s[0] / max(s.sum(), 1e-12))}
+
+
+class Localizer:
+    """Turns (depth, class mask) frames into a `Target` or a `NoTarget`."""
+
+    def __init__(self, intrinsics: Intrinsics, cam_to_robot: np.ndarray, config: PerceptionConfig | None = None) -> None:
+        self.intr = intrinsics
+        self.cam_to_robot = np.asarray(cam_to_robot, dtype=float)
+        if self.cam_to_robot.shape != (4, 4) or not np.all(np.isfinite(self.cam_to_robot)):
+            raise ValueError("camera extrinsic must be a finite 4x4 matrix")
+        self.cfg = config or PerceptionConfig()
+
+    def locate(self, depth: np.ndarray, mask: np.ndarray) -> Target | NoTarget:
+        why = _validate(depth, mask, self.intr)
+        if why:
+            return NoTarget(why)
+        cfg = self.cfg
+        rng = np.random.default_rng(cfg.seed)
+        d = depth_in_metres(depth)
+        d[(d < cfg.min_range) | (d > cfg.max_range)] = 0.0
+        if not np.any(d > 0):
+            return NoTarget("no valid depth in the frame")
+        tom_px = mask == CLASS_TOMATO
+        if not tom_px.any():
+            return NoTarget("no tomato pixels in the mask")
+        pts_t = _to_robot(backproject(d, self.intr, tom_px), self.cam_to_robot)
+        if len(pts_t) < cfg.min_tomato_points:
+            return NoTarget(f"only {len(pts_t)} tomato points with depth")
+        fits = [f for f in (fit_tomato(c, cfg, rng) for c in _clean(pts_t, cfg)) if f is not None]
+        good = [f for f in fits if f["rms"] <= cfg.max_sphere_rms]
+        if not good:
+            return NoTarget("no tomato cluster fits a sphere of plausible radius")
+        cam = self.cam_to_robot[:3, 3]
+        tomato = max(good, key=lambda f: (f["inliers"], -np.linalg.norm(f["center"] - cam)))
+        br_px = mask == CLASS_BRANCH
+        if not br_px.any():
+            return NoTarget("no branch pixels in the mask")
+        pts_b = _to_robot(backproject(d, self.intr, br_px), self.cam_to_robot)
+        near = pts_b[np.linalg.norm(pts_b - tomato["center"], axis=1) < cfg.branch_search]
+        if len(near) < cfg.min_branch_points:
+            return NoTarget(f"only {len(near)} branch points near the tomato")
+        clusters = _clean(near, cfg)
+        branch = None
+        for c in clusters:
+            branch = fit_branch_axis(c, cam, cfg, rng)
+            if branch is not None:
+                break
+        if branch is None:
+            return NoTarget("no straight branch segment near the tomato")
+        if branch["linearity"] < 0.6:
+            return NoTarget(f"branch points are not line-like (linearity {branch['linearity']:.2f})")
+        grasp = branch_grasp_point(tomato["center"], tomato["radius"], branch["point"], branch["axis"])
+        conf_t = min(1.0, tomato["inliers"] / 150.0) * max(0.0, 1.0 - tomato["rms"] / cfg.max_sphere_rms)
+        conf_b = min(1.0, branch["inliers"] / 80.0) * branch["linearity"]
+        return Target(tomato_center=tomato["center"], tomato_radius=tomato["radius"], branch_point=grasp,
+                      branch_axis=branch["axis"], confidence=float(np.sqrt(max(conf_t, 0) * max(conf_b, 0))),
+                      details={"tomato": {k: v for k, v in tomato.items() if k != "center"},
+                               "branch": {k: v for k, v in branch.items() if k not in ("point", "axis")},
+                               "tomato_candidates": len(good)})
