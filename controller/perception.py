@@ -213,6 +213,24 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
 class Localizer:
     """Turns (depth, class mask) frames into a `Target` or a `NoTarget`."""
 
+    def _disk_consistent(self, fit: dict, tomato_px: np.ndarray) -> bool:
+        """The fitted sphere's image disk must be mostly tomato in the mask (occlusion allowed), and
+        the tomato pixels right around it must not extend far beyond it."""
+        inv = np.linalg.inv(self.cam_to_robot)
+        c = inv[:3, :3] @ fit["center"] + inv[:3, 3]
+        if c[2] <= 0:
+            return False
+        rad = self.intr.fx * fit["radius"] / c[2]
+        u = self.intr.fx * c[0] / c[2] + self.intr.cx
+        v = self.intr.fy * c[1] / c[2] + self.intr.cy
+        h, w = tomato_px.shape
+        vs, us = np.ogrid[0:h, 0:w]
+        r2 = (us - u) ** 2 + (vs - v) ** 2
+        inside = int(tomato_px[r2 <= rad**2].sum())
+        ring = int(tomato_px[(r2 > (1.15 * rad) ** 2) & (r2 <= (1.6 * rad) ** 2)].sum())
+        area = np.pi * rad**2
+        return inside >= 0.3 * area and ring <= 0.3 * area
+
     def __init__(self, intrinsics: Intrinsics, cam_to_robot: np.ndarray, config: PerceptionConfig | None = None) -> None:
         self.intr = intrinsics
         self.cam_to_robot = np.asarray(cam_to_robot, dtype=float)
@@ -237,7 +255,8 @@ class Localizer:
         if len(pts_t) < cfg.min_tomato_points:
             return NoTarget(f"only {len(pts_t)} tomato points with depth")
         fits = [f for f in (fit_tomato(c, cfg, rng) for c in _clean(pts_t, cfg)) if f is not None]
-        good = [f for f in fits if f["rms"] <= cfg.max_sphere_rms]
+        good = [f for f in fits if f["rms"] <= cfg.max_sphere_rms and f["inliers"] >= 0.6 * f["points"]
+                and self._disk_consistent(f, tom_px)]
         if not good:
             return NoTarget("no tomato cluster fits a sphere of plausible radius")
         cam = self.cam_to_robot[:3, 3]
