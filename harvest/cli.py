@@ -107,7 +107,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                   steps=_int(args.steps, "--steps", 1), resume=args.resume, runs=args.runs,
                   n_envs=_int(args.n_envs, "--n-envs", 1), demos=_int(args.demos, "--demos"),
                   eval_every=_int(args.eval_every, "--eval-every", 1),
-                  eval_episodes=_int(args.eval_episodes, "--eval-episodes", 1), robust=not args.no_robust)
+                  eval_episodes=_int(args.eval_episodes, "--eval-episodes", 1), robust=not args.no_robust,
+                  buffer_size=_int(args.buffer_size, "--buffer-size", 1000))
     try:
         run = train(a)
     except ValueError as exc:
@@ -177,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--demos", default="200")
     s.add_argument("--eval-every", default="20000")
     s.add_argument("--eval-episodes", default="50")
+    s.add_argument("--buffer-size", default="1000000", help="replay buffer capacity (transitions)")
     s.add_argument("--no-robust", action="store_true", help="train without sensing/actuation randomisation")
     s.set_defaults(func=cmd_train)
 

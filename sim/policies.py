@@ -44,7 +44,10 @@ class TorchActorPolicy:
     """obs (n,) float32 → deterministic action tanh(mean) (12,), from a saved actor file."""
 
     def __init__(self, path: Path) -> None:
-        blob = th.load(path, map_location="cpu", weights_only=False)
+        try:
+            blob = th.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # pickle and zip errors of a file that is not a saved actor
+            raise ValueError(f"{path} is not a policy actor file ({type(exc).__name__})") from None
         if not isinstance(blob, dict) or "state_dict" not in blob or "arch" not in blob:
             raise ValueError(f"{path} is not a policy actor file")
         want = ObservationBuilder(blob["layout"]).fingerprint()
