@@ -49,6 +49,11 @@ class ArmDriver(ABC):
     """One arm's controller. Implementations: JakaTcpDriver (the real protocol), BulletArmDriver (sim)."""
 
     name: str = "arm"
+    fault: str | None = None
+
+    def reconnect(self) -> None:
+        self.close()
+        self.connect()
 
     @abstractmethod
     def connect(self) -> None: ...

@@ -72,6 +72,7 @@ def _relative_layout() -> ObservationLayout:
         add(role, _vec(f"{role}.orient_err", 3))
         add(role + "c", _vec(f"{role}.elbow", 3))
         add(role + "c", _vec(f"{role}.wrist", 3))
+        add(role + "c", _vec(f"{role}.ik_hint", 6))
     add("tbc", ["role_left_is_tomato"])
     add("c", _vec("tomato", 3))
     add("c", _vec("branch", 3))
@@ -138,9 +139,31 @@ class ObservationBuilder:
             else:
                 err = diff - np.dot(diff, approach) * approach  # offset of the point from the line
                 err = err / 0.05
-            out += [q[arm] / math.pi, tcp, approach, diff, [dist], err, frames[2, :3, 3], frames[4, :3, 3]]
+            hint = self.ik_hint(arm, q[arm], target)
+            out += [q[arm] / math.pi, tcp, approach, diff, [dist], err, frames[2, :3, 3], frames[4, :3, 3], hint]
         out += [[1.0 if tomato_arm == "left" else -1.0], tomato, branch]
         return np.concatenate([np.ravel(v) for v in out]).astype(np.float32)
+
+    def ik_hint(self, arm: str, q6: np.ndarray, target: np.ndarray, w: float = 0.3, lam: float = 0.05,
+                reach: float = 0.05) -> np.ndarray:
+        """A damped least-squares joint step towards `target` while pointing the tool at it, in action units.
+
+        Task error: the position error (clipped to `reach` m) and `w`·(approach × unit vector to the
+        target); the DLS step is divided by Δmax and scaled into [-1, 1] with one common factor.
+        Near the target (< 1 cm) only the position term remains.
+        """
+        inv = np.linalg.inv(self.kin.bases[arm])
+        jac, tcp = self.kin.arm.jacobian(q6)
+        t_b = inv[:3, :3] @ target + inv[:3, 3]
+        e = t_b - tcp[:3, 3]
+        d = float(np.linalg.norm(e))
+        ep = e * min(1.0, reach / max(d, 1e-9))
+        er = np.cross(tcp[:3, 2], e / d) if d > 0.01 else np.zeros(3)
+        jj = jac.copy()
+        jj[3:] *= w
+        dq = jj.T @ np.linalg.solve(jj @ jj.T + lam**2 * np.eye(6), np.concatenate([ep, w * er]))
+        a = dq / self.task.dq_max
+        return a / max(1.0, float(np.abs(a).max()))
 
     def to_model_order(self, action_role: np.ndarray, tomato_arm: str) -> np.ndarray:
         """Role-ordered 12-D vector (tomato arm, branch arm) → model order (left, right)."""

@@ -140,6 +140,15 @@ class JakaEmulator:
                 except OSError:
                     pass
 
+    def teleport(self, q: np.ndarray) -> None:
+        """Simulation only: put the arm at `q` (rad) at rest, e.g. home between harvest attempts."""
+        with self.lock:
+            self.q = np.array(q, dtype=float)
+            self.q_cmd = self.q.copy()
+            self._target = self.q.copy()
+            self._steps_left = 0
+            self.shared.set_arm(self.arm, self.q)
+
     # ------------------------------------------------------------------ faults
     def inject(self, fault: str, **kw) -> None:
         with self.lock:

@@ -140,12 +140,39 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    _need_sim()
+    if args.what == "segmenter":
+        raise CliError("no segmenter checkpoint exists yet (harvest train-seg is not built); nothing to export")
+    if not args.run:
+        raise CliError("export policy needs --run DIR (a training run directory)")
+    run = Path(args.run)
+    if not (run / args.checkpoint).exists() or not (run / "arch.json").exists():
+        raise CliError(f"{run} holds no {args.checkpoint} of a training run")
+    from harvest.seeds import parse_seeds
+    from export.ship import ship_policy
+
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    out = ship_policy(run, args.checkpoint, Path(args.out), evaluate_seeds=seeds)
+    _write_json(out, None)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     _need_sim()
     from sim.demo import run_demo
 
+    from controller.runtime import ModelError
+
     episodes = _int(args.episodes, "--episodes", 1)
-    report = run_demo(episodes=episodes, out=Path(args.out), start_seed=_int(args.start_seed, "--start-seed"))
+    try:
+        report = run_demo(episodes=episodes, out=Path(args.out), start_seed=_int(args.start_seed, "--start-seed"),
+                          policy=args.policy)
+    except ModelError as exc:
+        raise CliError(str(exc)) from None
     _write_json(report, args.json or str(Path(args.out) / "report.json"))
     return 0
 
@@ -189,11 +216,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--target-noise-mm", default="0", type=float)
     s.set_defaults(func=cmd_eval)
 
+    s = sub.add_parser("export", help="export a trained network to ONNX (with its card) into models/")
+    s.add_argument("what", choices=["policy", "segmenter"])
+    s.add_argument("--run", help="training run directory (runs/<arch>-<preset>-<layout>-s<seed>)")
+    s.add_argument("--checkpoint", default="best.zip")
+    s.add_argument("--out", default="models")
+    s.add_argument("--seeds", default="1000000:500", help="held-out scenes the card's metrics come from")
+    s.set_defaults(func=cmd_export)
+
     s = sub.add_parser("demo", help="the main job: harvest simulated scenes and write a report")
     s.add_argument("--episodes", default="3")
     s.add_argument("--start-seed", default="1000000")
     s.add_argument("--out", default="out/demo")
     s.add_argument("--json")
+    s.add_argument("--policy", default="shipped", help="shipped (models/policy-decoupled.onnx) | hint | PATH.onnx")
     s.set_defaults(func=cmd_demo)
     return p
 

@@ -1,100 +1,101 @@
-"""`harvest demo` on the simulator alone: sample scenes, render the camera, approach, report.
+"""`harvest demo`: harvest simulated scenes with the controller against the emulated hardware.
 
-This is the foundation's demo: it runs the approach in the kinematic simulator with the shipped
-decoupled policy when one is in models/ (otherwise the IK demonstration planner, and it says
-so), renders each scene's RGB-D frame and writes a JSON report and a picture.
+Starts the two JAKA emulators, the gripper firmware on a CAN bus and the camera server in this
+process, connects the controller through its real interfaces (TCP, CAN, camera socket), runs the
+shipped ONNX policy, and writes a JSON report and a picture of one harvest.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 
 import numpy as np
 
-from sim.camera import CameraConfig, render, write_frame
-from sim.env import DualArmHarvestEnv, EnvConfig
-from sim.evaluate import run_episode, summarise
+from sim.hil import SimulatedRig, hint_policy, score, summarise_hil
+from sim.scenebank import load_or_sample
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
 
 
-def _planner(env: DualArmHarvestEnv):
-    try:
-        from sim.policies import load_policy
+def load_demo_policy(spec: str):
+    """`shipped` (models/policy-decoupled.onnx, checked), `hint` (the scripted baseline) or a path."""
+    from controller.runtime import OnnxPolicy
 
-        policy, layout, label = load_policy("decoupled")
-        return policy, layout, label
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"[demo] no usable shipped policy ({exc}); using the IK demonstration planner")
-        return None, "relative", "ik-demonstration"
+    if spec == "hint":
+        return hint_policy(), {"policy": "ik-hint scripted controller"}
+    path = MODELS / "policy-decoupled.onnx" if spec == "shipped" else Path(spec)
+    pol = OnnxPolicy(path)  # refuses a missing, corrupt or foreign model (ModelError)
+    return pol, {"policy": str(path.name), "policy_sha256": pol.card.get("sha256")}
 
 
-def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000) -> dict:
+def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str = "shipped") -> dict:
     from tqdm import tqdm
 
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out.mkdir(parents=True, exist_ok=True)
-    policy, layout, label = _planner(None)
-    env = DualArmHarvestEnv(EnvConfig(layout=layout))
-    cam = CameraConfig()
-    records, t0 = [], time.perf_counter()
-    for i in tqdm(range(episodes), desc="harvest", unit="scene"):
-        seed = start_seed + i
-        env.reset(options={"scene_seed": seed})
-        frame = render(env.world, cam)
-        write_frame(frame, out / f"scene_{seed}", extra={"scene": env.scene.to_dict()})
-        if policy is None:
-            actions = iter(env.demo_actions())
-            act = lambda obs, it=actions: next(it, np.zeros(12))  # noqa: E731
-        else:
-            act = policy
-        rec = run_episode(env, act, seed)
-        records.append(rec)
-        if i == 0:
-            _picture(env, frame, out / "harvest.png", rec)
-    report = summarise(records, time.perf_counter() - t0)
-    report["planner"] = label
-    report["failures_by_cause"] = _causes(records)
-    report["note"] = "kinematic simulator only; the hardware-in-the-loop demo replaces this when the controller lands"
-    (out / "episodes.json").write_text(json.dumps(records, indent=1))
-    env.close()
+    pol, models = load_demo_policy(policy)
+    scenes = load_or_sample(list(range(start_seed, start_seed + episodes)), progress=True)
+    rig = SimulatedRig()
+    records, pictured = [], False
+    t0 = time.perf_counter()
+    try:
+        harvester = rig.connect_controller(pol, models=models)
+        for scene in tqdm(scenes, desc="harvest", unit="scene"):
+            rig.load(scene)
+            time.sleep(0.1)  # let the feeds report the new pose
+            att = harvester.harvest(f"scene-{scene.seed}")
+            rec = score(rig, att)
+            records.append(rec)
+            if not pictured and att.trace:
+                _picture(rig, scene, att, out / "harvest.png", rec)
+                pictured = True
+    finally:
+        rig.close()
+    report = summarise_hil(records, time.perf_counter() - t0)
+    report.update(models)
+    report["mask_source"] = "simulator ground-truth mask (no segmenter shipped yet; see issue 5)"
+    report["scenes"] = f"{start_seed}:{episodes}"
+    (out / "episodes.json").write_text(json.dumps(records, indent=1, default=str))
     return report
 
 
-def _causes(records: list[dict]) -> dict:
-    out: dict[str, int] = {}
-    for r in records:
-        if r["success"]:
-            continue
-        cause = "collision" if r["collision"] else "timeout" if r["timeout"] else "orientation"
-        out[cause] = out.get(cause, 0) + 1
-    return out
-
-
-def _picture(env: DualArmHarvestEnv, frame, path: Path, rec: dict) -> None:
+def _picture(rig: SimulatedRig, scene, att, path: Path, rec: dict) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tr = env.trace
+    from sim.camera import CameraConfig, render
+    from sim.world import HarvestWorld
+
+    w = HarvestWorld()
+    w.load_scene(scene)
+    frame = render(w, CameraConfig())
+    w.close()
+    q = np.array(att.trace)
+    kin = rig.kin
     fig = plt.figure(figsize=(11, 4.2))
     ax = fig.add_subplot(1, 2, 1)
     ax.imshow(frame.rgb)
-    ax.set_title(f"camera view, scene {rec['seed']}")
+    ax.set_title(f"camera view, scene {scene.seed}")
     ax.axis("off")
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
-    for key, color in (("tcp_tomato", "tab:red"), ("tcp_branch", "tab:green")):
-        p = np.array([m[key] for m in tr])
-        ax3.plot(p[:, 0], p[:, 1], p[:, 2], color=color, label=key.replace("tcp_", "") + " arm TCP")
-    s = env.scene
-    ax3.scatter(*s.tomato_center, color="red", s=80)
-    b = np.array([s.branch_start, s.branch_end])
+    for k, arm in enumerate(("left", "right")):
+        p = kin.tcp(arm, q[:, 6 * k: 6 * k + 6])[:, :3, 3]
+        role = "tomato" if arm == scene.tomato_arm else "branch"
+        ax3.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:red" if role == "tomato" else "tab:green",
+                 label=f"{arm} arm TCP ({role})")
+    ax3.scatter(*scene.tomato_center, color="red", s=80)
+    b = np.array([scene.branch_start, scene.branch_end])
     ax3.plot(b[:, 0], b[:, 1], b[:, 2], color="darkgreen", lw=3)
     ax3.set_xlabel("x (m)")
     ax3.set_ylabel("y (m)")
     ax3.set_zlabel("z (m)")
     ax3.legend(fontsize=7)
-    ax3.set_title("success" if rec["success"] else "failed")
+    ax3.set_title(("harvested" if rec["success"] else f"failed: {rec.get('failure_cause')}")[:60])
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

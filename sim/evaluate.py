@@ -88,7 +88,10 @@ def evaluate(policy: Policy, seeds: list[int], layout: str = "relative", target_
              env: DualArmHarvestEnv | None = None, progress: bool = False) -> dict:
     """Run `policy` deterministically on every seed (ideal simulator + optional target noise)."""
     own = env is None
-    env = env or DualArmHarvestEnv(EnvConfig(layout=layout))
+    if env is None:
+        from sim.scenebank import load_or_sample
+
+        env = DualArmHarvestEnv(EnvConfig(layout=layout), scenes=load_or_sample(seeds, progress=progress))
     t0 = time.perf_counter()
     it = seeds
     if progress:

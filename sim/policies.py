@@ -67,12 +67,17 @@ class TorchActorPolicy:
             return th.tanh(mean)[0].numpy()
 
 
+def card_path(path: Path) -> Path:
+    """The card beside a model: `x.onnx` → `x.json`, `x.pt` → `x.torch.json`."""
+    return path.with_suffix(".torch.json" if path.suffix == ".pt" else ".json")
+
+
 def verify_card(path: Path) -> dict:
     """Check `path` against the SHA-256 in its card; return the card."""
-    card_path = path.with_suffix(".json")
-    if not card_path.exists():
-        raise FileNotFoundError(f"model card {card_path} is missing; refusing {path.name}")
-    card = json.loads(card_path.read_text())
+    cpath = card_path(path)
+    if not cpath.exists():
+        raise FileNotFoundError(f"model card {cpath} is missing; refusing {path.name}")
+    card = json.loads(cpath.read_text())
     digest = sha256_file(path)
     if card.get("sha256") != digest:
         raise ValueError(f"{path.name}: SHA-256 {digest[:12]}… does not match its card ({str(card.get('sha256'))[:12]}…)")
@@ -92,7 +97,7 @@ def load_policy(spec: str) -> tuple[Callable[[np.ndarray], np.ndarray], str, str
     if not path.exists():
         raise FileNotFoundError(f"no policy at {spec} (expected decoupled, mlp or a .pt/.zip/.onnx path)")
     if path.suffix == ".pt":
-        if path.with_suffix(".json").exists():
+        if card_path(path).exists():
             verify_card(path)
         pol = TorchActorPolicy(path)
         return pol, pol.layout, str(path)

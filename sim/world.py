@@ -157,6 +157,18 @@ class HarvestWorld:
         self._scene_bodies += ["tomato", "branch"]
         self.scene = scene
 
+    def remove_part(self, name: str) -> None:
+        """Take one scene body out of the world (e.g. the tomato once it is picked)."""
+        if name in self._scene_bodies:
+            body = self._bodies.pop(name)
+            self._names.pop(body)
+            self._kinds.pop(name)
+            self._p.removeBody(body)
+            self._scene_bodies.remove(name)
+
+    def has_part(self, name: str) -> bool:
+        return name in self._bodies
+
     def clear_scene(self) -> None:
         for name in self._scene_bodies:
             body = self._bodies.pop(name)

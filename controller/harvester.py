@@ -1,0 +1,337 @@
+"""The harvest state machine and its 30 Hz approach loop (read → observe → infer → guard → smooth → write).
+
+perceive → assign arms (paper rule) → approach with the policy → close the branch gripper
+(stabilise) → close the tomato gripper and detach (pick) → retreat → release → home.
+Every state has a time-out; every failure halts the arms, opens the grippers and retreats along
+the path the arms came (recovery), and the attempt records exactly one failure cause.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from controller.drivers import DualArmDriver, DriverError
+from controller.endeffectors.client import EndEffectorClient, GripperError
+from controller.kinematics import DualArmKinematics
+from controller.loop import RealtimeLoop
+from controller.observation import ObservationBuilder
+from controller.perception import Localizer, NoTarget, Target
+from controller.safety import Inputs, SafetyGuard, SafetyLimits, Status
+from controller.smoothing import Smoother
+from controller.task import DEFAULT_TASK, assign_arms, other_arm
+
+log = logging.getLogger("controller.harvester")
+
+STATES = ("PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE", "PICK", "RETREAT", "RELEASE", "HOME")
+
+
+@dataclass
+class HarvestConfig:
+    timeouts: dict = field(default_factory=lambda: {"PERCEIVE": 5.0, "APPROACH": 14.0, "STABILIZE": 3.0,
+                                                    "PICK": 5.0, "RETREAT": 6.0, "RELEASE": 3.0, "HOME": 20.0})
+    #: the approach ends when both TCPs stay this close to the perceived targets (tighter than the
+    #: task's 2 cm success radius, which is what the grippers' capture range is scored against)
+    stop_radius: float = 0.015
+    settle_cycles: int = 3  # cycles both TCPs must stay within the radius
+    retreat_steps: int = 20  # recorded points walked back after the pick
+    min_confidence: float = 0.2
+    rate_hz: float = DEFAULT_TASK.rate_hz
+    realtime: bool = False
+    safety: SafetyLimits = field(default_factory=lambda: SafetyLimits(max_tracking_error=0.25))
+
+
+class AttemptFailed(Exception):
+    def __init__(self, state: str, cause: str) -> None:
+        super().__init__(f"{state}: {cause}")
+        self.state, self.cause = state, cause
+
+
+@dataclass
+class Attempt:
+    scene_id: str
+    outcome: str = "running"  # "success" | "failed"
+    failure_state: str | None = None
+    failure_cause: str | None = None
+    tomato_arm: str | None = None
+    target: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)  # s per state
+    approach_cycles: int = 0
+    statuses: dict = field(default_factory=dict)  # status code → cycles
+    loop: dict = field(default_factory=dict)
+    phases: dict = field(default_factory=dict)
+    models: dict = field(default_factory=dict)
+    trace: list = field(default_factory=list)  # measured joints during the approach (rad)
+
+
+class Harvester:
+    def __init__(self, arms: DualArmDriver, grippers: EndEffectorClient, camera, policy: Callable,
+                 localizer_factory: Callable, segment: Callable | None = None, layout: str = "relative",
+                 config: HarvestConfig | None = None, models: dict | None = None,
+                 on_status: Callable[[str], None] | None = None, healthy: Callable[[], None] | None = None) -> None:
+        self.arms, self.grippers, self.camera, self.policy = arms, grippers, camera, policy
+        self.localizer_factory = localizer_factory
+        self.segment = segment  # rgb → class mask; None = use the mask the simulator sends
+        self.cfg = config or HarvestConfig()
+        self.kin = DualArmKinematics()
+        self.builder = ObservationBuilder(layout, self.kin)
+        self.models = models or {}
+        self.on_status = on_status or (lambda s: None)
+        self.healthy = healthy or (lambda: None)
+        self.state = "IDLE"
+        self.stop_requested = False
+
+    # ------------------------------------------------------------------ helpers
+    def _enter(self, state: str, attempt: Attempt) -> float:
+        self.state = state
+        self.on_status(state)
+        log.info("%s: %s", attempt.scene_id, state)
+        return time.monotonic()
+
+    def _leave(self, state: str, t0: float, attempt: Attempt) -> None:
+        attempt.timings[state] = round(time.monotonic() - t0, 4)
+        if attempt.timings[state] > self.cfg.timeouts.get(state, math.inf):
+            raise AttemptFailed(state, "timeout")
+
+    def _joints(self) -> tuple[np.ndarray, float, dict]:
+        states = self.arms.states()
+        q = np.concatenate([states["left"].q, states["right"].q])
+        age = max(s.age for s in states.values())
+        return q, age, states
+
+    def _tcp_errors(self, q12: np.ndarray, targets: dict[str, np.ndarray]) -> dict[str, float]:
+        out = {}
+        for k, arm in enumerate(("left", "right")):
+            out[arm] = float(np.linalg.norm(self.kin.tcp(arm, q12[6 * k: 6 * k + 6])[:3, 3] - targets[arm]))
+        return out
+
+    def prepare(self) -> None:
+        """Make both arms ready to stream: a fresh servo handshake where a stream is not running.
+
+        Refuses (AttemptFailed) during an e-stop: that needs an operator. A protective stop is
+        cleared first; a lost link is reconnected.
+        """
+        for name, d in self.arms.arms.items():
+            s = d.state()
+            if s.estop:
+                raise AttemptFailed("PREPARE", f"{name} arm in e-stop: operator reset needed")
+            if getattr(d, "streaming", s.in_servo) and not d.fault:
+                continue
+            try:
+                if not s.link_ok or (d.fault and "link lost" in d.fault):
+                    d.reconnect()
+                if s.protective_stop or s.error_code not in ("0x0", "0", ""):
+                    d.clear_error()
+                d.fault = None
+                if not d.state().enabled:
+                    d.power_on()
+                    d.enable()
+                d.enter_servo()
+            except DriverError as exc:
+                raise AttemptFailed("PREPARE", f"{name} arm not ready: {exc}") from None
+
+    # ------------------------------------------------------------------ the attempt
+    def harvest(self, scene_id: str) -> Attempt:
+        att = Attempt(scene_id=scene_id, models=self.models)
+        path: list[np.ndarray] = []
+        try:
+            self.prepare()
+            target = self._perceive(att)
+            t0 = self._enter("ASSIGN", att)
+            att.tomato_arm = assign_arms(target.tomato_center, target.branch_point)
+            self._leave("ASSIGN", t0, att)
+            path = self._approach(att, target)
+            t0 = self._enter("STABILIZE", att)
+            self._gripper(lambda: self.grippers.close_on_object("branch", timeout=self.cfg.timeouts["STABILIZE"]))
+            self._leave("STABILIZE", t0, att)
+            t0 = self._enter("PICK", att)
+            self._gripper(lambda: self.grippers.close_on_object("tomato", timeout=2.0))
+            self._gripper(lambda: self.grippers.detach(timeout=self.cfg.timeouts["PICK"]))
+            self._leave("PICK", t0, att)
+            t0 = self._enter("RETREAT", att)
+            self._follow(list(reversed(path[-self.cfg.retreat_steps:])), "RETREAT")
+            self._leave("RETREAT", t0, att)
+            t0 = self._enter("RELEASE", att)
+            self._gripper(lambda: self.grippers.open("branch"))
+            self._leave("RELEASE", t0, att)
+            t0 = self._enter("HOME", att)
+            self._follow(list(reversed(path[:-self.cfg.retreat_steps])), "HOME")
+            self._gripper(lambda: self.grippers.open("tomato"))  # the fruit goes into the bin at home
+            self._leave("HOME", t0, att)
+            att.outcome = "success"
+        except AttemptFailed as exc:
+            att.outcome, att.failure_state, att.failure_cause = "failed", exc.state, exc.cause
+            log.warning("%s failed in %s: %s", scene_id, exc.state, exc.cause)
+            self._recover(path)
+        self.state = "IDLE"
+        self.on_status("IDLE")
+        return att
+
+    def _gripper(self, fn) -> None:
+        try:
+            fn()
+        except GripperError as exc:
+            raise AttemptFailed(self.state, f"gripper: {exc}") from None
+
+    def _perceive(self, att: Attempt) -> Target:
+        t0 = self._enter("PERCEIVE", att)
+        try:
+            frame = self.camera.get_frame()
+        except Exception as exc:  # CameraError and socket errors
+            raise AttemptFailed("PERCEIVE", f"camera: {exc}") from None
+        if self.segment is not None:
+            ts = time.perf_counter()
+            mask = self.segment(frame.rgb)
+            att.phases["segment_ms"] = 1000 * (time.perf_counter() - ts)
+        elif frame.mask is not None:
+            mask = frame.mask
+        else:
+            raise AttemptFailed("PERCEIVE", "no segmenter configured and the camera sends no mask")
+        tg = time.perf_counter()
+        result = self.localizer_factory(frame.intrinsics, frame.cam_to_robot).locate(frame.depth_mm, mask)
+        att.phases["geometry_ms"] = 1000 * (time.perf_counter() - tg)
+        if isinstance(result, NoTarget):
+            raise AttemptFailed("PERCEIVE", f"no target: {result.reason}")
+        if result.confidence < self.cfg.min_confidence:
+            raise AttemptFailed("PERCEIVE", f"no target: confidence {result.confidence:.2f} too low")
+        att.target = {"tomato_center": result.tomato_center.tolist(), "tomato_radius": result.tomato_radius,
+                      "branch_point": result.branch_point.tolist(), "confidence": result.confidence}
+        self._perceived_at = frame.stamp
+        self._leave("PERCEIVE", t0, att)
+        return result
+
+    def _approach(self, att: Attempt, target: Target) -> list[np.ndarray]:
+        t0 = self._enter("APPROACH", att)
+        tomato_arm = att.tomato_arm
+        targets = {tomato_arm: target.tomato_center, other_arm(tomato_arm): target.branch_point}
+        q0, _, _ = self._joints()
+        guard = SafetyGuard(self.cfg.safety)
+        guard.seed(q0)
+        smoother = Smoother(q0, period=1.0 / self.cfg.rate_hz)
+        loop = RealtimeLoop(self.cfg.rate_hz)
+        path = [q0.copy()]
+        state = {"inside": 0, "status": None, "done": False}
+        max_cycles = int(self.cfg.timeouts["APPROACH"] * self.cfg.rate_hz)
+
+        def cycle(timer) -> bool:
+            with timer.phase("read"):
+                q, age, states = self._joints()
+                s_l, s_r = states["left"], states["right"]
+            with timer.phase("observe"):
+                obs = self.builder.build(q, target.tomato_center, target.branch_point, tomato_arm)
+            with timer.phase("infer"):
+                t_inf = time.monotonic()
+                a = np.asarray(self.policy(obs), dtype=float)
+                dq = self.builder.to_model_order(a, tomato_arm) * self.builder.task.dq_max
+                policy_age = time.monotonic() - t_inf
+            with timer.phase("guard"):
+                x = Inputs(q_meas=q, dq=dq, state_age=age, perception_age=0.0, policy_age=policy_age,
+                           estop=s_l.estop or s_r.estop, protective_stop=s_l.protective_stop or s_r.protective_stop,
+                           link_ok=s_l.link_ok and s_r.link_ok, need_perception=False)
+                q_target, status = guard.check(x)
+            with timer.phase("smooth"):
+                q_s = smoother.halt() if status.is_halt else smoother.step(q_target)
+            with timer.phase("write"):
+                try:
+                    self.arms.command(q_s)
+                except DriverError as exc:
+                    state["status"] = Status.HALT_LINK_LOST
+                    att.statuses["driver_error"] = str(exc)
+                    return False
+            att.statuses[status.value] = att.statuses.get(status.value, 0) + 1
+            path.append(q_s.copy())
+            att.trace.append(q.tolist())
+            if status.is_halt:
+                state["status"] = status
+                return not smoother.stopped  # stream the deceleration, then end
+            self.healthy()
+            err = self._tcp_errors(q, targets)
+            err_cmd = self._tcp_errors(q_s, targets)  # where the arms come to rest if we stop now
+            inside = max(*err.values(), *err_cmd.values()) <= self.cfg.stop_radius
+            state["inside"] = state["inside"] + 1 if inside else 0
+            if state["inside"] >= self.cfg.settle_cycles:
+                state["done"] = True
+                return False
+            return not self.stop_requested
+
+        def overrun(consecutive: int) -> None:
+            if consecutive >= 3 and guard.halt is None:
+                guard.halt = Status.HALT_OVERRUN
+
+        loop.on_overrun = overrun
+        stats = loop.run(cycle, max_cycles=max_cycles, realtime=self.cfg.realtime)
+        att.approach_cycles = stats.cycles
+        att.loop = stats.report()
+        att.phases.update({f"{k}_ms": v for k, v in loop.timer.stats().items()})
+        att.timings["APPROACH"] = round(time.monotonic() - t0, 4)
+        if state["status"] is not None:
+            raise AttemptFailed("APPROACH", state["status"].value)
+        if self.stop_requested:
+            raise AttemptFailed("APPROACH", "stop requested")
+        if not state["done"]:
+            raise AttemptFailed("APPROACH", "timeout")
+        self._settle(path[-1])
+        return path
+
+    def _settle(self, q_goal: np.ndarray, tol: float = math.radians(0.3), timeout: float = 1.0) -> None:
+        """Hold `q_goal` until the measured joints are there (the streams converge to it)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            q, _, _ = self._joints()
+            if np.abs(q - q_goal).max() < tol:
+                return
+            time.sleep(0.01)
+
+    def _follow(self, points: list[np.ndarray], state_name: str) -> None:
+        """Stream recorded joint points back through the smoother at the loop rate."""
+        if not points:
+            return
+        q0, _, _ = self._joints()
+        sm = Smoother(q0, period=1.0 / self.cfg.rate_hz)
+        loop = RealtimeLoop(self.cfg.rate_hz)
+        it = iter(points)
+        last = {"q": points[-1], "tail": 0}
+
+        def cycle(timer) -> bool:
+            q, age, states = self._joints()
+            if any(s.estop or s.protective_stop or not s.link_ok for s in states.values()):
+                raise AttemptFailed(state_name, "arm fault during motion")
+            nxt = next(it, None)
+            if nxt is None:
+                last["tail"] += 1
+                q_s = sm.step(last["q"])
+            else:
+                q_s = sm.step(nxt)
+            try:
+                self.arms.command(q_s)
+            except DriverError as exc:
+                raise AttemptFailed(state_name, f"driver: {exc}") from None
+            self.healthy()
+            return not (nxt is None and sm.stopped and np.abs(q - last["q"]).max() < math.radians(0.5)) and last["tail"] < 60
+
+        loop.run(cycle, max_cycles=int(self.cfg.timeouts[state_name] * self.cfg.rate_hz))
+
+    def _recover(self, path: list[np.ndarray]) -> None:
+        """After a failure: halt, open both grippers, and back out along the approach if the arms allow."""
+        self.state = "RECOVER"
+        self.on_status("RECOVER")
+        try:
+            self.arms.stop()
+        except DriverError:
+            pass
+        for g in ("tomato", "branch"):
+            try:
+                self.grippers.open(g, timeout=1.5)
+            except GripperError:
+                pass
+        try:
+            states = self.arms.states()
+            if all(s.in_servo and s.link_ok and not (s.estop or s.protective_stop) for s in states.values()) and path:
+                self._follow(list(reversed(path)), "HOME")
+        except (AttemptFailed, DriverError) as exc:
+            log.warning("recovery could not return home: %s", exc)

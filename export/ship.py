@@ -1,0 +1,92 @@
+"""Ship a trained policy: checkpoint → models/policy-<arch>.pt and .onnx, each with its card.
+
+The card records how it was trained (command, seed, steps, wall time, which checkpoint), on what
+(scene seed ranges), its measured metrics (held-out scenes at 0 and 5 mm target noise, for the
+torch original and the ONNX file) and its SHA-256.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+from harvest.seeds import HELD_OUT, TRAIN_SEEDS, VALIDATION_SEEDS
+from sim.policies import MODELS, card_path, save_actor, sha256_file
+
+
+def _metrics_summary(res: dict) -> dict:
+    keep = ("episodes", "success_rate", "collision_rate", "timeout_rate", "final_error_mm", "theta_deg", "d_mm",
+            "orientation_ok_fraction", "steps", "wall_s", "seeds", "target_noise_mm")
+    return {k: res[k] for k in keep if k in res}
+
+
+def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MODELS, evaluate_seeds=None,
+                noises_mm=(0.0, 5.0)) -> dict:
+    """Write the .pt and .onnx of the run's checkpoint into `out_dir` and evaluate both."""
+    from export.policy import export_policy, parity, random_observations
+    from sim.evaluate import evaluate
+    from sim.policies import TorchActorPolicy
+    from sim.train import load_actor
+    from controller.runtime import OnnxPolicy
+
+    run_dir = Path(run_dir)
+    arch_info = json.loads((run_dir / "arch.json").read_text())
+    state = json.loads((run_dir / "state.json").read_text())
+    actor, _ = load_actor(run_dir / checkpoint)
+    arch, preset, layout = arch_info["arch"], arch_info["preset"], arch_info["layout"]
+    name = f"policy-{arch}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pt = out_dir / f"{name}.pt"
+    save_actor(actor.net, pt, arch, layout, preset)
+    trained = {
+        "command": f"harvest train --arch {arch} --preset {preset} --layout {layout} --seed {arch_info['seed']} "
+                   f"--steps {state['steps']}",
+        "seed": arch_info["seed"],
+        "steps": state["steps"],
+        "wall_s": round(state["wall_s"], 1),
+        "checkpoint": checkpoint if checkpoint != "best.zip" else
+        f"best.zip: best validation success ({state.get('best')}) at step {state.get('best_step')}",
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + ", 2 CPU cores, no GPU",
+        "algorithm": "SAC (stable-baselines3 2.9.2) with IK demonstrations in the replay buffer and "
+                     "sensing/actuation randomisation (sim/env.py RobustConfig.training)",
+    }
+    data = {"training_scenes": f"seeds {TRAIN_SEEDS[0]:,}..{TRAIN_SEEDS[1] - 1:,}",
+            "validation_scenes": f"seeds {VALIDATION_SEEDS[0]:,}..{VALIDATION_SEEDS[0] + 49:,} (50, during training)",
+            "held_out_scenes": f"seeds {HELD_OUT[0]:,}..{HELD_OUT[0] + HELD_OUT[1] - 1:,}"}
+    seeds = evaluate_seeds or list(range(HELD_OUT[0], HELD_OUT[0] + HELD_OUT[1]))
+    torch_pol = TorchActorPolicy(pt)
+    recorded: list = []
+
+    def recording(obs):
+        if len(recorded) < 10_000:
+            recorded.append(obs.copy())
+        return torch_pol(obs)
+
+    metrics = {}
+    for n in noises_mm:
+        res = evaluate(recording, seeds, layout=layout, target_noise=n / 1000.0, progress=True)
+        metrics[f"target_noise_{n:g}mm"] = _metrics_summary(res)
+    card = {"name": name, "arch": arch, "preset": preset, "layout": layout, "trained": trained, "data": data,
+            "metrics": metrics, "sha256": sha256_file(pt), "written": time.strftime("%Y-%m-%d %H:%M:%S")}
+    card_path(pt).write_text(json.dumps(card, indent=2) + "\n")
+
+    onnx_path = out_dir / f"{name}.onnx"
+    onnx_card = {k: v for k, v in card.items() if k not in ("sha256", "metrics")}
+    onnx_card["torch_metrics"] = metrics
+    export_policy(pt, onnx_path, onnx_card)
+    import numpy as np
+
+    par = {"random": parity(pt, onnx_path, random_observations(layout, 10_000, seed=1)),
+           "recorded": parity(pt, onnx_path, np.array(recorded))}
+    ort_pol = OnnxPolicy(onnx_path)
+    onnx_metrics = {}
+    for n in noises_mm:
+        res = evaluate(ort_pol, seeds, layout=layout, target_noise=n / 1000.0, progress=True)
+        onnx_metrics[f"target_noise_{n:g}mm"] = _metrics_summary(res)
+    full = json.loads(onnx_path.with_suffix(".json").read_text())
+    full["onnx_metrics"] = onnx_metrics
+    full["parity"] = par
+    onnx_path.with_suffix(".json").write_text(json.dumps(full, indent=2) + "\n")
+    return {"pt": str(pt), "onnx": str(onnx_path), "torch": metrics, "onnx_metrics": onnx_metrics, "parity": par}

@@ -1,0 +1,177 @@
+"""Simulated hardware in the loop: the controller against the emulated robot over real interfaces.
+
+On this machine: two JAKA emulators on loopback TCP sharing one PyBullet world, the two gripper
+firmware nodes on a python-can bus, and a camera server rendering the scene. The controller
+talks to them only through `JakaTcpDriver`, `EndEffectorClient` and `SocketCamera`.
+
+The harness is the world's truth: it loads each scene, homes the arms between attempts, tells the
+gripper firmware whether something lies between its jaws (the TCP within 2 cm of the true target),
+takes the tomato out of the world once detached, and scores the attempt against the true scene.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from controller.drivers import DualArmDriver
+from controller.endeffectors.bus import BusConfig, open_bus
+from controller.endeffectors.client import EndEffectorClient
+from controller.harvester import Attempt, HarvestConfig, Harvester
+from controller.jaka.driver import JakaTcpDriver
+from controller.kinematics import DualArmKinematics
+from controller.perception import Localizer
+from controller.camera import SocketCamera
+from controller.robot_model import DEFAULT_MODEL
+from controller.task import DEFAULT_TASK
+from firmware_stubs.gripper import GripperNode
+from firmware_stubs.jaka import DualJakaEmulator, EmulatorConfig
+from sim.camera_server import CameraServer
+from sim.scene import Scene
+
+
+class SimulatedRig:
+    """Everything on the robot's side of the interfaces, in this process."""
+
+    def __init__(self, emulator_config: EmulatorConfig | None = None) -> None:
+        self.emu = DualJakaEmulator(config=emulator_config or EmulatorConfig(power_delay=0.1)).start()
+        self.channel = f"harvest-{uuid.uuid4().hex[:8]}"
+        self._buses = [open_bus(BusConfig(channel=self.channel)) for _ in range(2)]
+        self.grippers = {"branch": GripperNode(self._buses[0], "branch").start(),
+                         "tomato": GripperNode(self._buses[1], "tomato").start()}
+        self.scene: Scene | None = None
+        self.camera = CameraServer(self._camera_state).start()
+        self.kin = DualArmKinematics()
+        self._stop = threading.Event()
+        self.picked = False
+        threading.Thread(target=self._monitor, name="rig-monitor", daemon=True).start()
+
+    def _camera_state(self):
+        with self.emu.shared.lock:
+            return self.scene, self.emu.shared.q.copy()
+
+    def load(self, scene: Scene) -> None:
+        """A new plant in front of the robot, arms at home, grippers open.
+
+        The controller's streams are stopped first (leaving servo mode); its next attempt makes a
+        fresh servo handshake from the new measured pose (`Harvester.prepare`).
+        """
+        if hasattr(self, "_controller"):
+            self._controller[0].leave_servo()
+        with self.emu.shared.lock:
+            self.emu.world.load_scene(scene)
+            self.scene = scene
+            self.picked = False
+        home = DEFAULT_MODEL.home_dual()
+        self.emu.left.teleport(home[:6])
+        self.emu.right.teleport(home[6:])
+        for g in self.grippers.values():
+            g.object_width = None
+
+    def _monitor(self) -> None:
+        while not self._stop.is_set():
+            time.sleep(0.01)
+            scene = self.scene
+            if scene is None:
+                continue
+            with self.emu.shared.lock:
+                q = self.emu.shared.q.copy()
+            tcp = {arm: self.kin.tcp(arm, q[6 * k: 6 * k + 6])[:3, 3] for k, arm in enumerate(("left", "right"))}
+            t_near = np.linalg.norm(tcp[scene.tomato_arm] - scene.tomato_center) <= DEFAULT_TASK.success_radius
+            b_near = np.linalg.norm(tcp[scene.branch_arm] - scene.branch_point) <= DEFAULT_TASK.success_radius
+            tg, bg = self.grippers["tomato"], self.grippers["branch"]
+            if tg.state in ("OPEN", "OPENING", "CLOSING") and not self.picked:
+                tg.object_width = 2 * scene.tomato_radius if t_near else None
+            if bg.state in ("OPEN", "OPENING", "CLOSING"):
+                bg.object_width = 2 * scene.branch_radius if b_near else None
+            if tg.state == "DETACHED" and not self.picked:
+                with self.emu.shared.lock:
+                    self.emu.world.remove_part("tomato")  # the fruit now travels in the gripper
+                self.picked = True
+
+    def connect_controller(self, policy, models: dict | None = None, config: HarvestConfig | None = None) -> Harvester:
+        left = JakaTcpDriver("127.0.0.1", self.emu.left.command_port, self.emu.left.state_port, name="left")
+        right = JakaTcpDriver("127.0.0.1", self.emu.right.command_port, self.emu.right.state_port, name="right")
+        arms = DualArmDriver(left, right)
+        arms.startup()
+        grippers = EndEffectorClient(BusConfig(channel=self.channel))
+        grippers.wait_alive(2.0)
+        camera = SocketCamera("127.0.0.1", self.camera.port)
+        self._controller = (arms, grippers, camera)
+        return Harvester(arms, grippers, camera, policy, Localizer, config=config, models=models)
+
+    def close(self) -> None:
+        self._stop.set()
+        if hasattr(self, "_controller"):
+            arms, grippers, camera = self._controller
+            arms.leave_servo()
+            arms.close()
+            grippers.close()
+            camera.close()
+        self.camera.close()
+        for g in self.grippers.values():
+            g.close()
+        time.sleep(0.05)
+        for b in self._buses:
+            b.shutdown()
+        self.emu.close()
+
+
+def score(rig: SimulatedRig, att: Attempt) -> dict:
+    """The attempt against the world's truth: picked, branch held, no arm fault."""
+    emu = rig.emu
+    faults = [e.errcode for e in (emu.left, emu.right) if e.errcode not in ("0x0", "")]
+    rec = asdict(att)
+    rec.pop("trace", None)
+    rec["picked"] = bool(rig.picked)
+    rec["arm_faults"] = faults
+    rec["success"] = att.outcome == "success" and rig.picked and not faults
+    if att.outcome == "success" and not rec["success"]:
+        rec["failure_cause"] = "picked nothing" if not rig.picked else f"arm fault {faults}"
+    return rec
+
+
+def hint_policy(layout: str = "relative"):
+    """The scripted Jacobian-hint controller (a baseline and a test double): follow the obs's ik_hint."""
+    from controller.observation import get_layout
+
+    idx = [i for i, n in enumerate(get_layout(layout).names) if n.endswith("ik_hint[0]") or "ik_hint" in n]
+
+    def act(obs):
+        return np.asarray(obs)[idx]
+
+    return act
+
+
+def summarise_hil(records: list[dict], wall_s: float) -> dict:
+    n = len(records)
+    causes: dict[str, int] = {}
+    lateness, missed, cycles = [], 0, 0
+    for r in records:
+        if not r["success"]:
+            c = f"{r.get('failure_state') or 'END'}: {r.get('failure_cause')}"
+            causes[c] = causes.get(c, 0) + 1
+        lp = r.get("loop") or {}
+        if lp:
+            missed += lp.get("missed_cycles", 0)
+            cycles += lp.get("cycles", 0)
+            w = lp.get("wake_lateness_ms", {})
+            if w.get("max") is not None:
+                lateness.append(w)
+    def agg(key):
+        vals = [w[key] for w in lateness if w.get(key) is not None]
+        return max(vals) if key == "max" and vals else (float(np.median(vals)) if vals else None)
+    return {
+        "episodes": n,
+        "success_rate": sum(r["success"] for r in records) / max(n, 1),
+        "failures_by_cause": causes,
+        "loop": {"cycles": cycles, "missed_cycles": missed,
+                 "wake_lateness_ms": {"p50": agg("p50"), "p99": agg("p99"), "max": agg("max")},
+                 "note": "p50/p99 are medians over attempts of each attempt's percentile; max is the overall max"},
+        "wall_s": wall_s,
+    }
