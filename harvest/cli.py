@@ -108,7 +108,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                   n_envs=_int(args.n_envs, "--n-envs", 1), demos=_int(args.demos, "--demos"),
                   eval_every=_int(args.eval_every, "--eval-every", 1),
                   eval_episodes=_int(args.eval_episodes, "--eval-episodes", 1), robust=not args.no_robust,
-                  buffer_size=_int(args.buffer_size, "--buffer-size", 1000))
+                  buffer_size=_int(args.buffer_size, "--buffer-size", 1000), demo_source=args.demo_source,
+                  bc_steps=_int(args.bc_steps, "--bc-steps"), critic_warmup=_int(args.critic_warmup, "--critic-warmup"))
     try:
         run = train(a)
     except ValueError as exc:
@@ -206,6 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--eval-every", default="20000")
     s.add_argument("--eval-episodes", default="50")
     s.add_argument("--buffer-size", default="1000000", help="replay buffer capacity (transitions)")
+    s.add_argument("--demo-source", choices=["hint", "plan"], default="hint",
+                   help="demonstrations: the IK-hint controller or the sampler's IK path")
+    s.add_argument("--bc-steps", default="3000", help="behaviour-cloning updates of the actor before SAC (0: none)")
+    s.add_argument("--critic-warmup", default="10000", help="env steps with the actor frozen while the critic learns")
     s.add_argument("--no-robust", action="store_true", help="train without sensing/actuation randomisation")
     s.set_defaults(func=cmd_train)
 

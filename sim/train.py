@@ -49,6 +49,10 @@ class TrainArgs:
     buffer_size: int = 1_000_000
     gradient_steps: int = 1
     threads: int = 1
+    demo_source: str = "hint"  # "hint": the IK-hint controller; "plan": the sampler's IK path
+    bc_steps: int = 3000  # behaviour-cloning updates of the actor on the demonstrations (0 = none)
+    critic_warmup: int = 10_000  # env steps during which only the critic learns (actor lr 0)
+    ent_init: float = 0.02  # initial entropy coefficient (auto-tuned afterwards)
 
     @property
     def run_name(self) -> str:
@@ -65,23 +69,49 @@ def _make_env(args: TrainArgs, rank: int):
     return thunk
 
 
-def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> int:
-    """Step an ideal env along IK demonstrations and add the transitions to the replay buffer."""
-    env = DualArmHarvestEnv(EnvConfig(layout=args.layout))
+class WarmupSAC(SAC):
+    """SAC whose actor learning rate is 0 for the first `critic_warmup` env steps (the critic learns
+    the value of the behaviour-cloned policy before the actor follows its gradient)."""
+
+    critic_warmup: int = 0
+
+    def _update_learning_rate(self, optimizers) -> None:
+        super()._update_learning_rate(optimizers)
+        if self.num_timesteps < self.critic_warmup:
+            for g in self.actor.optimizer.param_groups:
+                g["lr"] = 0.0
+
+
+def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]:
+    """Step an env along demonstrations and add the transitions to the replay buffer.
+
+    Half the episodes run in the ideal simulator, half with the training randomisation, so the
+    demonstrations cover what the policy will see.
+    """
     rng = np.random.default_rng(args.seed + 12345)
     buf = model.replay_buffer
     pending: list[tuple] = []
     added = 0
-    for _ in range(n_episodes):
+    envs = [DualArmHarvestEnv(EnvConfig(layout=args.layout)),
+            DualArmHarvestEnv(EnvConfig(layout=args.layout, robust=RobustConfig.training()))]
+    hint_idx = [i for i, n in enumerate(envs[0].obs_builder.layout.names) if "ik_hint" in n]
+    for ep in range(n_episodes):
+        env = envs[ep % 2] if args.demo_source == "hint" else envs[0]
         seed = int(rng.integers(0, VALIDATION_SEEDS[0]))
         obs, _ = env.reset(seed=seed, options={"scene_seed": seed})
-        for a in env.demo_actions():
+        plan = iter(env.demo_actions()) if args.demo_source == "plan" else None
+        for _ in range(env.task.max_steps):
+            a = next(plan, None) if plan is not None else np.asarray(obs)[hint_idx]
+            if a is None:
+                break
+            a = np.asarray(a, dtype=np.float32)
             nobs, r, term, trunc, info = env.step(a)
-            pending.append((obs, nobs, a.astype(np.float32), r, term))
+            pending.append((obs, nobs, a, r, term))
             obs = nobs
             if term or trunc:
                 break
-    env.close()
+    for env in envs:
+        env.close()
     n = model.n_envs
     for i in range(0, len(pending) - n + 1, n):
         chunk = pending[i: i + n]
@@ -91,7 +121,25 @@ def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> int:
             [{} for _ in chunk],
         )
         added += n
-    return added
+    return added, pending
+
+
+def behaviour_clone(model: SAC, demos: list, steps: int, seed: int, log_std: float = -1.6) -> float:
+    """Fit the actor's tanh(mean) to the demonstrated actions (MSE) and its log-std to `log_std`."""
+    actor = model.policy.actor
+    obs = th.as_tensor(np.stack([d[0] for d in demos]), dtype=th.float32)
+    act = th.as_tensor(np.stack([d[2] for d in demos]), dtype=th.float32)
+    opt = th.optim.Adam(actor.net.parameters(), lr=1e-3)
+    g = th.Generator().manual_seed(seed)
+    loss = th.tensor(0.0)
+    for _ in range(steps):
+        idx = th.randint(0, len(obs), (256,), generator=g)
+        mean, ls = actor.net(obs[idx])
+        loss = th.mean((th.tanh(mean) - act[idx]) ** 2) + 0.1 * th.mean((ls - log_std) ** 2)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(loss)
 
 
 class TrainMonitor(BaseCallback):
@@ -225,7 +273,8 @@ def train(args: TrainArgs) -> Path:
     venv = DummyVecEnv([_make_env(args, i) for i in range(args.n_envs)])
     ckpt = run_dir / "model.zip"
     if args.resume and ckpt.exists():
-        model = SAC.load(ckpt, env=venv, device="cpu")
+        model = WarmupSAC.load(ckpt, env=venv, device="cpu")
+        model.critic_warmup = args.critic_warmup
         saved = json.loads((run_dir / "arch.json").read_text())
         if saved["arch"] != args.arch or saved["layout"] != args.layout or saved["preset"] != args.preset:
             raise ValueError(f"checkpoint in {run_dir} is {saved}, not {args.arch}/{args.preset}/{args.layout}")
@@ -235,18 +284,23 @@ def train(args: TrainArgs) -> Path:
     elif ckpt.exists():
         raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or remove it")
     else:
-        model = SAC(
+        model = WarmupSAC(
             StructuredSACPolicy, venv,
             policy_kwargs=dict(arch=args.arch, layout=args.layout, preset=args.preset, net_arch=[]),
             learning_rate=args.learning_rate, buffer_size=args.buffer_size, batch_size=args.batch_size,
-            learning_starts=2_000, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=args.gradient_steps,
-            ent_coef="auto", target_entropy=-12.0, seed=args.seed, device="cpu", verbose=0,
+            learning_starts=0 if args.bc_steps else 2_000, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=args.gradient_steps,
+            ent_coef=f"auto_{args.ent_init}", target_entropy=-12.0, seed=args.seed, device="cpu", verbose=0,
         )
+        model.critic_warmup = args.critic_warmup
         (run_dir / "arch.json").write_text(json.dumps(
             {"arch": args.arch, "preset": args.preset, "layout": args.layout, "seed": args.seed}, indent=2))
         if args.demos:
-            n = fill_demos(model, args, args.demos)
-            print(f"[demos] {n} IK-demonstration transitions in the replay buffer")
+            n, demos = fill_demos(model, args, args.demos)
+            print(f"[demos] {n} {args.demo_source} demonstration transitions in the replay buffer", flush=True)
+            if args.bc_steps:
+                loss = behaviour_clone(model, demos, args.bc_steps, args.seed)
+                print(f"[bc] actor initialised by behaviour cloning: {args.bc_steps} updates, loss {loss:.4f}",
+                      flush=True)
         reset = True
     model.set_logger(configure(str(run_dir), ["csv", "tensorboard"]))
     monitor = TrainMonitor(args, run_dir, args.steps)
