@@ -43,7 +43,9 @@ class HarvestConfig:
     min_confidence: float = 0.2
     rate_hz: float = DEFAULT_TASK.rate_hz
     realtime: bool = False
-    safety: SafetyLimits = field(default_factory=lambda: SafetyLimits(max_tracking_error=0.25))
+    #: the simulated rig shares one Python process (and the GIL) with the emulators: allow 6 cycles
+    #: of state age and 0.25 rad of tracking lag there; the robot PC config uses the tighter defaults
+    safety: SafetyLimits = field(default_factory=lambda: SafetyLimits(max_tracking_error=0.25, max_state_age=0.2))
 
 
 class AttemptFailed(Exception):

@@ -162,6 +162,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    _need_sim()
+    if args.what == "inference":
+        from sim.bench import bench_inference
+
+        _write_json(bench_inference(_int(args.n, "--n", 100)), args.json)
+        return 0
+    raise CliError(f"benchmark {args.what!r} is not built yet")
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     _need_sim()
     from sim.demo import run_demo
@@ -209,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--buffer-size", default="1000000", help="replay buffer capacity (transitions)")
     s.add_argument("--demo-source", choices=["hint", "plan"], default="hint",
                    help="demonstrations: the IK-hint controller or the sampler's IK path")
-    s.add_argument("--bc-steps", default="3000", help="behaviour-cloning updates of the actor before SAC (0: none)")
+    s.add_argument("--bc-steps", default="15000", help="behaviour-cloning updates of the actor before SAC (0: none)")
     s.add_argument("--critic-warmup", default="10000", help="env steps with the actor frozen while the critic learns")
     s.add_argument("--no-robust", action="store_true", help="train without sensing/actuation randomisation")
     s.set_defaults(func=cmd_train)
@@ -228,6 +238,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="models")
     s.add_argument("--seeds", default="1000000:500", help="held-out scenes the card's metrics come from")
     s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("bench", help="benchmarks: print and write JSON")
+    s.add_argument("what", choices=["inference", "perception", "hil", "soak"])
+    s.add_argument("--json")
+    s.add_argument("--n", default="5000", help="calls per measurement")
+    s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("demo", help="the main job: harvest simulated scenes and write a report")
     s.add_argument("--episodes", default="3")

@@ -39,7 +39,7 @@ class SimulatedRig:
     """Everything on the robot's side of the interfaces, in this process."""
 
     def __init__(self, emulator_config: EmulatorConfig | None = None) -> None:
-        self.emu = DualJakaEmulator(config=emulator_config or EmulatorConfig(power_delay=0.1)).start()
+        self.emu = DualJakaEmulator(config=emulator_config or EmulatorConfig(power_delay=0.1, feed_period=0.016)).start()
         self.channel = f"harvest-{uuid.uuid4().hex[:8]}"
         self._buses = [open_bus(BusConfig(channel=self.channel)) for _ in range(2)]
         self.grippers = {"branch": GripperNode(self._buses[0], "branch").start(),

@@ -85,7 +85,11 @@ def verify_card(path: Path) -> dict:
 
 
 def load_policy(spec: str) -> tuple[Callable[[np.ndarray], np.ndarray], str, str]:
-    """`decoupled`, `mlp`, or a path to .pt / .zip / .onnx → (policy, layout, label)."""
+    """`decoupled`, `mlp`, `hint` (the scripted IK-hint controller), or a path to .pt / .zip / .onnx."""
+    if spec == "hint":
+        from sim.hil import hint_policy
+
+        return hint_policy("relative"), "relative", "ik-hint scripted controller (follows the observation's ik_hint)"
     if spec in SHIPPED:
         path = MODELS / f"{SHIPPED[spec]}.pt"
         if not path.exists():

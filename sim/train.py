@@ -50,7 +50,7 @@ class TrainArgs:
     gradient_steps: int = 1
     threads: int = 1
     demo_source: str = "hint"  # "hint": the IK-hint controller; "plan": the sampler's IK path
-    bc_steps: int = 3000  # behaviour-cloning updates of the actor on the demonstrations (0 = none)
+    bc_steps: int = 15000  # behaviour-cloning updates of the actor on the demonstrations (0 = none)
     critic_warmup: int = 10_000  # env steps during which only the critic learns (actor lr 0)
     ent_init: float = 0.02  # initial entropy coefficient (auto-tuned afterwards)
 
@@ -70,16 +70,82 @@ def _make_env(args: TrainArgs, rank: int):
 
 
 class WarmupSAC(SAC):
-    """SAC whose actor learning rate is 0 for the first `critic_warmup` env steps (the critic learns
-    the value of the behaviour-cloned policy before the actor follows its gradient)."""
+    """SAC with two additions for learning from demonstrations (SAC+BC, after TD3+BC):
+
+    - the actor's learning rate is 0 for the first `critic_warmup` env steps, so the critic learns the
+      value of the behaviour-cloned policy before the actor follows its gradient;
+    - the actor loss is the SAC loss normalised by the mean |Q| of the batch, times `bc_alpha`, plus
+      the mean squared error between tanh(mean) and the demonstrated action on a demo batch.
+    Critic, target networks and the entropy coefficient are updated exactly as in SAC.
+    """
 
     critic_warmup: int = 0
+    bc_alpha: float = 2.5
+    demo_obs: th.Tensor | None = None
+    demo_act: th.Tensor | None = None
 
     def _update_learning_rate(self, optimizers) -> None:
         super()._update_learning_rate(optimizers)
         if self.num_timesteps < self.critic_warmup:
             for g in self.actor.optimizer.param_groups:
                 g["lr"] = 0.0
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        from stable_baselines3.common.utils import polyak_update
+        from torch.nn import functional as F
+
+        if self.demo_obs is None:
+            return super().train(gradient_steps, batch_size)
+        self.policy.set_training_mode(True)
+        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+        actor_frozen = self.num_timesteps < self.critic_warmup
+        for _ in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            actions_pi, log_prob = self.actor.action_log_prob(data.observations)
+            log_prob = log_prob.reshape(-1, 1)
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef = th.exp(self.log_ent_coef.detach())
+                ent_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+                self.ent_coef_optimizer.zero_grad()
+                ent_loss.backward()
+                self.ent_coef_optimizer.step()
+            else:
+                ent_coef = self.ent_coef_tensor
+            with th.no_grad():
+                next_a, next_logp = self.actor.action_log_prob(data.next_observations)
+                next_q = th.cat(self.critic_target(data.next_observations, next_a), dim=1).min(dim=1, keepdim=True)[0]
+                next_q = next_q - ent_coef * next_logp.reshape(-1, 1)
+                target_q = data.rewards + (1 - data.dones) * self.gamma * next_q
+            current = self.critic(data.observations, data.actions)
+            critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current)
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+            if not actor_frozen:
+                q_pi = th.cat(self.critic(data.observations, actions_pi), dim=1).min(dim=1, keepdim=True)[0]
+                lam = self.bc_alpha / q_pi.abs().mean().detach().clamp(min=1e-3)
+                idx = th.randint(0, len(self.demo_obs), (batch_size,))
+                mean, _ = self.actor.net(self.demo_obs[idx])
+                bc = th.mean((th.tanh(mean) - self.demo_act[idx]) ** 2)
+                actor_loss = lam * (ent_coef * log_prob - q_pi).mean() + bc
+                self.actor.optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor.optimizer.step()
+                self.logger.record("train/bc_loss", float(bc))
+                self.logger.record("train/actor_loss", float(actor_loss))
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+            polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+            self.logger.record("train/critic_loss", float(critic_loss))
+            self.logger.record("train/ent_coef", float(ent_coef))
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def set_demos(self, demos: list) -> None:
+        self.demo_obs = th.as_tensor(np.stack([d[0] for d in demos]), dtype=th.float32)
+        self.demo_act = th.as_tensor(np.stack([d[2] for d in demos]), dtype=th.float32)
 
 
 def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]:
@@ -130,6 +196,7 @@ def behaviour_clone(model: SAC, demos: list, steps: int, seed: int, log_std: flo
     obs = th.as_tensor(np.stack([d[0] for d in demos]), dtype=th.float32)
     act = th.as_tensor(np.stack([d[2] for d in demos]), dtype=th.float32)
     opt = th.optim.Adam(actor.net.parameters(), lr=1e-3)
+    sched = th.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, steps), eta_min=5e-5)
     g = th.Generator().manual_seed(seed)
     loss = th.tensor(0.0)
     for _ in range(steps):
@@ -139,6 +206,7 @@ def behaviour_clone(model: SAC, demos: list, steps: int, seed: int, log_std: flo
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sched.step()
     return float(loss)
 
 
@@ -280,6 +348,10 @@ def train(args: TrainArgs) -> Path:
             raise ValueError(f"checkpoint in {run_dir} is {saved}, not {args.arch}/{args.preset}/{args.layout}")
         if (run_dir / "replay.pkl").exists():
             model.load_replay_buffer(run_dir / "replay.pkl")
+        if (run_dir / "demos.npz").exists() and args.bc_steps:
+            d = np.load(run_dir / "demos.npz")
+            model.demo_obs = th.as_tensor(d["obs"], dtype=th.float32)
+            model.demo_act = th.as_tensor(d["act"], dtype=th.float32)
         reset = False
     elif ckpt.exists():
         raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or remove it")
@@ -297,6 +369,10 @@ def train(args: TrainArgs) -> Path:
         if args.demos:
             n, demos = fill_demos(model, args, args.demos)
             print(f"[demos] {n} {args.demo_source} demonstration transitions in the replay buffer", flush=True)
+            np.savez_compressed(run_dir / "demos.npz", obs=np.stack([d[0] for d in demos]),
+                                act=np.stack([d[2] for d in demos]))
+            if args.bc_steps:
+                model.set_demos(demos)
             if args.bc_steps:
                 loss = behaviour_clone(model, demos, args.bc_steps, args.seed)
                 print(f"[bc] actor initialised by behaviour cloning: {args.bc_steps} updates, loss {loss:.4f}",

@@ -1,0 +1,49 @@
+"""Benchmarks (measurements, not tests): print and write JSON."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
+
+
+def _lat(fn, x, n: int = 5000, warm: int = 200) -> dict:
+    for _ in range(warm):
+        fn(x)
+    ts = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        fn(x)
+        ts[i] = time.perf_counter() - t0
+    ms = ts * 1000.0
+    return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max()), "n": n}
+
+
+def bench_inference(n: int = 5000) -> dict:
+    """Policy at batch 1 (and the segmenter on one frame, once one is shipped): ONNX Runtime vs torch."""
+    import torch as th
+
+    from controller.runtime import OnnxPolicy
+    from export.policy import random_observations
+    from sim.policies import TorchActorPolicy
+
+    th.set_num_threads(1)
+    out: dict = {"threads": 1, "cpu": os.cpu_count(), "note": "one intra-op thread, no spinning (controller.runtime)"}
+    onnx_path, pt_path = MODELS / "policy-decoupled.onnx", MODELS / "policy-decoupled.pt"
+    if onnx_path.exists() and pt_path.exists():
+        ort_pol, torch_pol = OnnxPolicy(onnx_path), TorchActorPolicy(pt_path)
+        obs = random_observations(ort_pol.layout, 1)[0]
+        out["policy_onnx_ms"] = _lat(ort_pol, obs, n)
+        out["policy_torch_ms"] = _lat(torch_pol, obs, n)
+    else:
+        out["policy_onnx_ms"] = out["policy_torch_ms"] = None
+        out["policy_missing"] = "models/policy-decoupled.onnx/.pt not shipped"
+    seg = MODELS / "segmenter.onnx"
+    out["segmenter_onnx_ms"] = out["segmenter_torch_ms"] = None
+    if not seg.exists():
+        out["segmenter_missing"] = "models/segmenter.onnx not shipped yet (issue 5)"
+    return out
