@@ -109,7 +109,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                   eval_every=_int(args.eval_every, "--eval-every", 1),
                   eval_episodes=_int(args.eval_episodes, "--eval-episodes", 1), robust=not args.no_robust,
                   buffer_size=_int(args.buffer_size, "--buffer-size", 1000), demo_source=args.demo_source,
-                  bc_steps=_int(args.bc_steps, "--bc-steps"), critic_warmup=_int(args.critic_warmup, "--critic-warmup"))
+                  bc_steps=_int(args.bc_steps, "--bc-steps"), critic_warmup=_int(args.critic_warmup, "--critic-warmup"),
+                  bc_alpha=float(args.bc_alpha))
     try:
         run = train(a)
     except ValueError as exc:
@@ -159,6 +160,16 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     out = ship_policy(run, args.checkpoint, Path(args.out), evaluate_seeds=seeds)
     _write_json(out, None)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from harvest.report import report
+
+    try:
+        report(Path(args.db), args.since, args.json, args.png)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from None
     return 0
 
 
@@ -221,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="demonstrations: the IK-hint controller or the sampler's IK path")
     s.add_argument("--bc-steps", default="15000", help="behaviour-cloning updates of the actor before SAC (0: none)")
     s.add_argument("--critic-warmup", default="10000", help="env steps with the actor frozen while the critic learns")
+    s.add_argument("--bc-alpha", default="0.05", help="weight of the |Q|-normalised SAC actor loss against the BC term")
     s.add_argument("--no-robust", action="store_true", help="train without sensing/actuation randomisation")
     s.set_defaults(func=cmd_train)
 
@@ -238,6 +250,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="models")
     s.add_argument("--seeds", default="1000000:500", help="held-out scenes the card's metrics come from")
     s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("report", help="the operator's summary of the harvest records")
+    s.add_argument("--db", default="out/demo/records.sqlite")
+    s.add_argument("--since", help="ISO date/time, or an age like 2h / 7d")
+    s.add_argument("--json", help="write the summary as JSON")
+    s.add_argument("--png", help="write a chart")
+    s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("bench", help="benchmarks: print and write JSON")
     s.add_argument("what", choices=["inference", "perception", "hil", "soak"])

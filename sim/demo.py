@@ -38,6 +38,9 @@ def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str 
     out.mkdir(parents=True, exist_ok=True)
     pol, models = load_demo_policy(policy)
     scenes = load_or_sample(list(range(start_seed, start_seed + episodes)), progress=True)
+    from controller.records import RecordStore
+
+    store = RecordStore(out / "records.sqlite")
     rig = SimulatedRig()
     records, pictured = [], False
     t0 = time.perf_counter()
@@ -49,11 +52,13 @@ def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str 
             att = harvester.harvest(f"scene-{scene.seed}")
             rec = score(rig, att)
             records.append(rec)
+            store.add({**rec, "outcome": "success" if rec["success"] else "failed"})
             if not pictured and att.trace:
                 _picture(rig, scene, att, out / "harvest.png", rec)
                 pictured = True
     finally:
         rig.close()
+        store.close()
     report = summarise_hil(records, time.perf_counter() - t0)
     report.update(models)
     report["mask_source"] = "simulator ground-truth mask (no segmenter shipped yet; see issue 5)"

@@ -53,6 +53,7 @@ class TrainArgs:
     bc_steps: int = 15000  # behaviour-cloning updates of the actor on the demonstrations (0 = none)
     critic_warmup: int = 10_000  # env steps during which only the critic learns (actor lr 0)
     ent_init: float = 0.02  # initial entropy coefficient (auto-tuned afterwards)
+    bc_alpha: float = 0.05  # weight of the |Q|-normalised SAC actor loss against the BC error
 
     @property
     def run_name(self) -> str:
@@ -343,6 +344,7 @@ def train(args: TrainArgs) -> Path:
     if args.resume and ckpt.exists():
         model = WarmupSAC.load(ckpt, env=venv, device="cpu")
         model.critic_warmup = args.critic_warmup
+        model.bc_alpha = args.bc_alpha
         saved = json.loads((run_dir / "arch.json").read_text())
         if saved["arch"] != args.arch or saved["layout"] != args.layout or saved["preset"] != args.preset:
             raise ValueError(f"checkpoint in {run_dir} is {saved}, not {args.arch}/{args.preset}/{args.layout}")
@@ -364,6 +366,7 @@ def train(args: TrainArgs) -> Path:
             ent_coef=f"auto_{args.ent_init}", target_entropy=-12.0, seed=args.seed, device="cpu", verbose=0,
         )
         model.critic_warmup = args.critic_warmup
+        model.bc_alpha = args.bc_alpha
         (run_dir / "arch.json").write_text(json.dumps(
             {"arch": args.arch, "preset": args.preset, "layout": args.layout, "seed": args.seed}, indent=2))
         if args.demos:

@@ -1,0 +1,126 @@
+"""Harvest records in an embedded SQLite database (WAL, one transaction per attempt, migrations).
+
+A crash or power cut loses nothing already committed and never leaves a half-written row: each
+attempt is one INSERT inside its own transaction, with `synchronous=FULL` in WAL mode.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from pathlib import Path
+
+SCHEMA_VERSION = 2
+
+MIGRATIONS = {
+    1: [
+        """CREATE TABLE attempts (
+            id INTEGER PRIMARY KEY AUTOINCREMENT,
+            started REAL NOT NULL,            -- unix time (s)
+            scene_id TEXT NOT NULL,
+            outcome TEXT NOT NULL CHECK (outcome IN ('success', 'failed')),
+            failure_state TEXT,
+            failure_cause TEXT,
+            tomato_arm TEXT,
+            target_json TEXT NOT NULL,        -- perceived targets (m, robot frame) and confidence
+            timings_json TEXT NOT NULL,       -- s per state
+            models_json TEXT NOT NULL         -- model file checksums
+        )""",
+        "CREATE INDEX attempts_started ON attempts(started)",
+    ],
+    2: [
+        "ALTER TABLE attempts ADD COLUMN loop_json TEXT NOT NULL DEFAULT '{}'",  # loop timing stats
+        "ALTER TABLE attempts ADD COLUMN phases_json TEXT NOT NULL DEFAULT '{}'",  # per-phase ms
+    ],
+}
+
+
+class RecordStore:
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.db = sqlite3.connect(str(self.path), timeout=5.0, isolation_level=None)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=FULL")
+        self.migrate()
+
+    def version(self) -> int:
+        return int(self.db.execute("PRAGMA user_version").fetchone()[0])
+
+    def migrate(self) -> None:
+        v = self.version()
+        if v > SCHEMA_VERSION:
+            raise RuntimeError(f"{self.path}: schema version {v} is newer than this software ({SCHEMA_VERSION})")
+        for target in range(v + 1, SCHEMA_VERSION + 1):
+            self.db.execute("BEGIN IMMEDIATE")
+            try:
+                for stmt in MIGRATIONS[target]:
+                    self.db.execute(stmt)
+                self.db.execute(f"PRAGMA user_version={target}")
+                self.db.execute("COMMIT")
+            except Exception:
+                self.db.execute("ROLLBACK")
+                raise
+
+    def add(self, attempt: dict, started: float | None = None) -> int:
+        """Store one attempt (a dict with the Attempt fields) in its own transaction; returns its id."""
+        row = (
+            started if started is not None else time.time(), str(attempt["scene_id"]), attempt["outcome"],
+            attempt.get("failure_state"), attempt.get("failure_cause"), attempt.get("tomato_arm"),
+            json.dumps(attempt.get("target", {})), json.dumps(attempt.get("timings", {})),
+            json.dumps(attempt.get("models", {})), json.dumps(attempt.get("loop", {}), default=str),
+            json.dumps(attempt.get("phases", {}), default=str),
+        )
+        self.db.execute("BEGIN IMMEDIATE")
+        try:
+            cur = self.db.execute(
+                "INSERT INTO attempts (started, scene_id, outcome, failure_state, failure_cause, tomato_arm, "
+                "target_json, timings_json, models_json, loop_json, phases_json) VALUES (?,?,?,?,?,?,?,?,?,?,?)", row)
+            self.db.execute("COMMIT")
+        except Exception:
+            self.db.execute("ROLLBACK")
+            raise
+        return int(cur.lastrowid)
+
+    def attempts(self, since: float | None = None) -> list[dict]:
+        q = "SELECT * FROM attempts" + (" WHERE started >= ?" if since is not None else "") + " ORDER BY id"
+        cur = self.db.execute(q, (since,) if since is not None else ())
+        cols = [c[0] for c in cur.description]
+        out = []
+        for r in cur.fetchall():
+            d = dict(zip(cols, r))
+            for k in [k for k in d if k.endswith("_json")]:
+                d[k[:-5]] = json.loads(d.pop(k))
+            out.append(d)
+        return out
+
+    def close(self) -> None:
+        self.db.close()
+
+
+def summary(rows: list[dict]) -> dict:
+    """The operator's numbers: attempts, success rate, failures by cause, timing percentiles (s)."""
+    import numpy as np
+
+    n = len(rows)
+    causes: dict[str, int] = {}
+    for r in rows:
+        if r["outcome"] != "success":
+            key = f"{r['failure_state']}: {r['failure_cause']}"
+            causes[key] = causes.get(key, 0) + 1
+    timing: dict[str, dict] = {}
+    states = sorted({k for r in rows for k in r["timings"]})
+    for s in states:
+        v = np.array([r["timings"][s] for r in rows if s in r["timings"]], dtype=float)
+        timing[s] = {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)), "max": float(v.max()),
+                     "n": int(v.size)}
+    total = [sum(r["timings"].values()) for r in rows if r["outcome"] == "success"]
+    return {
+        "attempts": n,
+        "successes": sum(r["outcome"] == "success" for r in rows),
+        "success_rate": (sum(r["outcome"] == "success" for r in rows) / n) if n else None,
+        "failures_by_cause": dict(sorted(causes.items(), key=lambda kv: -kv[1])),
+        "timing_s": timing,
+        "cycle_s_successful": {"p50": float(np.percentile(total, 50)), "max": float(max(total))} if total else None,
+    }
