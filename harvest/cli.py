@@ -163,6 +163,19 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_config(args: argparse.Namespace) -> int:
+    from controller.config import ConfigError, load_config
+
+    try:
+        load_config(args.file)
+    except ConfigError as exc:
+        for p in exc.problems:
+            print(f"harvest config check: {p}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"{args.file}: ok")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from harvest.report import report
 
@@ -250,6 +263,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="models")
     s.add_argument("--seeds", default="1000000:500", help="held-out scenes the card's metrics come from")
     s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("config", help="validate a service configuration")
+    s.add_argument("action", choices=["check"])
+    s.add_argument("file")
+    s.set_defaults(func=cmd_config)
 
     s = sub.add_parser("report", help="the operator's summary of the harvest records")
     s.add_argument("--db", default="out/demo/records.sqlite")

@@ -38,14 +38,17 @@ from sim.scene import Scene
 class SimulatedRig:
     """Everything on the robot's side of the interfaces, in this process."""
 
-    def __init__(self, emulator_config: EmulatorConfig | None = None) -> None:
-        self.emu = DualJakaEmulator(config=emulator_config or EmulatorConfig(power_delay=0.1, feed_period=0.016)).start()
-        self.channel = f"harvest-{uuid.uuid4().hex[:8]}"
-        self._buses = [open_bus(BusConfig(channel=self.channel)) for _ in range(2)]
+    def __init__(self, emulator_config: EmulatorConfig | None = None, bus: BusConfig | None = None,
+                 ports: tuple[int, int, int, int] = (0, 0, 0, 0), camera_port: int = 0) -> None:
+        self.emu = DualJakaEmulator(ports=ports, config=emulator_config or EmulatorConfig(power_delay=0.1,
+                                                                                          feed_period=0.016)).start()
+        self.bus_config = bus or BusConfig(channel=f"harvest-{uuid.uuid4().hex[:8]}")
+        self.channel = self.bus_config.channel
+        self._buses = [open_bus(self.bus_config) for _ in range(2)]
         self.grippers = {"branch": GripperNode(self._buses[0], "branch").start(),
                          "tomato": GripperNode(self._buses[1], "tomato").start()}
         self.scene: Scene | None = None
-        self.camera = CameraServer(self._camera_state).start()
+        self.camera = CameraServer(self._camera_state, port=camera_port).start()
         self.kin = DualArmKinematics()
         self._stop = threading.Event()
         self.picked = False

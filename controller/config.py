@@ -1,0 +1,183 @@
+"""The service configuration (TOML): schema, validation with one message per problem, defaults.
+
+`load_config(path)` returns a nested dict with every key filled in, or raises `ConfigError` whose
+`problems` list says, one line each, what is wrong (unknown key, wrong type, out-of-range value,
+missing file). `example_toml()` renders the schema as a commented example.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+
+class ConfigError(ValueError):
+    def __init__(self, problems: list[str]) -> None:
+        super().__init__("; ".join(problems))
+        self.problems = problems
+
+
+@dataclass(frozen=True)
+class Key:
+    type: type | tuple
+    default: Any
+    doc: str
+    check: Callable[[Any], str | None] | None = None
+    file: bool = False  # must name an existing file
+    optional: bool = False  # None / absent allowed
+
+
+def rng(lo: float, hi: float) -> Callable[[Any], str | None]:
+    return lambda v: None if lo <= v <= hi else f"must be within [{lo}, {hi}]"
+
+
+def one_of(*options) -> Callable[[Any], str | None]:
+    return lambda v: None if v in options else f"must be one of {', '.join(map(str, options))}"
+
+
+def _matrix4(v) -> str | None:
+    ok = isinstance(v, list) and len(v) == 4 and all(isinstance(r, list) and len(r) == 4 and
+                                                      all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                          for x in r) for r in v)
+    return None if ok else "must be a 4x4 list of numbers (camera→robot transform, m)"
+
+
+PORT = rng(1, 65535)
+ARM = {
+    "host": Key(str, "10.5.5.100", "controller address"),
+    "command_port": Key(int, 10001, "JSON command port", PORT),
+    "state_port": Key(int, 10000, "state feed port", PORT),
+}
+SCHEMA: dict[str, dict[str, Key] | dict] = {
+    "arms": {
+        "backend": Key(str, "jaka-tcp", "driver backend", one_of("jaka-tcp", "pybullet")),
+        "speed_fraction": Key(float, 0.5, "servo stream speed limit as a fraction of 180 deg/s", rng(0.05, 0.95)),
+        "left": ARM,
+        "right": {**ARM, "host": Key(str, "10.5.5.101", "controller address")},
+    },
+    "camera": {
+        "backend": Key(str, "socket", "socket (simulated camera server) or realsense", one_of("socket", "realsense")),
+        "host": Key(str, "127.0.0.1", "camera server address (socket backend)"),
+        "port": Key(int, 10100, "camera server port (socket backend)", PORT),
+        "extrinsic": Key(list, [[0, 0, 1, 0.15], [-1, 0, 0, 0], [0, -1, 0, 0.75], [0, 0, 0, 1]],
+                         "camera→robot transform (m), used by the realsense backend", _matrix4),
+    },
+    "can": {
+        "interface": Key(str, "virtual", "python-can interface", one_of("virtual", "udp_multicast", "socketcan")),
+        "channel": Key(str, "harvest", "bus channel (vcan0 / can0 for socketcan)"),
+        "heartbeat_timeout_s": Key(float, 0.35, "a gripper without heartbeat this long is lost", rng(0.05, 5.0)),
+    },
+    "models": {
+        "policy": Key(str, "models/policy-decoupled.onnx", "ONNX policy (its card must sit beside it)", file=True),
+        "segmenter": Key(str, None, "ONNX segmenter; absent = use the simulator's mask", file=True, optional=True),
+    },
+    "rates": {
+        "loop_hz": Key(float, 30.0, "control loop rate", rng(1.0, 125.0)),
+        "realtime": Key(bool, True, "try SCHED_FIFO and mlockall for the loop"),
+    },
+    "safety": {
+        "limit_margin_deg": Key(float, 2.0, "keep this far inside each joint range", rng(0.0, 20.0)),
+        "max_state_age_s": Key(float, 0.083, "robot state older than this halts", rng(0.01, 2.0)),
+        "max_perception_age_s": Key(float, 1.0, "perception older than this halts", rng(0.05, 10.0)),
+        "max_policy_age_s": Key(float, 0.1, "policy output older than this halts", rng(0.01, 1.0)),
+        "max_tracking_error_rad": Key(float, 0.05, "commanded-vs-measured bound", rng(0.005, 0.5)),
+    },
+    "records": {
+        "path": Key(str, "/var/lib/harvester/records.sqlite", "SQLite database of harvest attempts"),
+    },
+    "service": {
+        "max_attempts": Key(int, 0, "stop after this many attempts (0 = run until stopped)", rng(0, 10**9)),
+        "idle_s": Key(float, 2.0, "wait between attempts when nothing is in view", rng(0.0, 3600.0)),
+    },
+}
+
+
+def _typename(t) -> str:
+    return " or ".join(x.__name__ for x in t) if isinstance(t, tuple) else t.__name__
+
+
+def _validate(section: dict, data: dict, prefix: str, base: Path, problems: list[str]) -> dict:
+    out = {}
+    if not isinstance(data, dict):
+        problems.append(f"{prefix.rstrip('.') or 'config'}: must be a table")
+        return out
+    for k in data:
+        if k not in section:
+            problems.append(f"{prefix}{k}: unknown key")
+    for k, spec in section.items():
+        name = prefix + k
+        if isinstance(spec, dict):
+            out[k] = _validate(spec, data.get(k, {}), name + ".", base, problems)
+            continue
+        if k not in data:
+            out[k] = spec.default
+            continue
+        v = data[k]
+        want = spec.type
+        if want is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if (isinstance(v, bool) and want is not bool) or not isinstance(v, want):
+            problems.append(f"{name}: expected {_typename(want)}, got {type(v).__name__} {v!r}")
+            continue
+        if spec.check is not None:
+            msg = spec.check(v)
+            if msg:
+                problems.append(f"{name}: {v!r} {msg}")
+                continue
+        if spec.file and v is not None:
+            p = Path(v) if Path(v).is_absolute() else base / v
+            if not p.is_file():
+                problems.append(f"{name}: file {p} does not exist")
+                continue
+            v = str(p)
+        out[k] = v
+    return out
+
+
+def load_config(path: str | Path, base: Path | None = None) -> dict:
+    """Parse and validate; relative model paths resolve against `base` (default: the working directory)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError([f"{path}: config file does not exist"])
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{path}: not valid TOML ({exc})"]) from None
+    problems: list[str] = []
+    cfg = _validate(SCHEMA, data, "", base or Path.cwd(), problems)
+    if cfg.get("models", {}).get("policy") is None and "models.policy" not in " ".join(problems):
+        problems.append("models.policy: required")
+    if problems:
+        raise ConfigError(problems)
+    return cfg
+
+
+def example_toml() -> str:
+    """Every key with its default and meaning, as TOML."""
+    lines = ["# Harvester service configuration (python -m controller --config FILE).",
+             "# Every key is optional; the value shown is the default. Units: SI unless the key says otherwise.", ""]
+
+    def fmt(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return f'"{v}"'
+        return repr(v)
+
+    def emit(section: dict, prefix: str) -> None:
+        scalars = {k: s for k, s in section.items() if not isinstance(s, dict)}
+        if scalars:
+            lines.append(f"[{prefix.rstrip('.')}]")
+            for k, s in scalars.items():
+                lines.append(f"# {s.doc}")
+                lines.append(f"# {k} = (unset)" if s.default is None else f"{k} = {fmt(s.default)}")
+            lines.append("")
+        for k, s in section.items():
+            if isinstance(s, dict):
+                emit(s, prefix + k + ".")
+
+    for k, s in SCHEMA.items():
+        emit(s, k + ".")
+    return "\n".join(lines)

@@ -1,0 +1,67 @@
+"""`python -m sim.rig`: the simulated robot as its own process, for the service (HIL).
+
+Two JAKA emulators (TCP), the gripper firmware on a python-can `udp_multicast` bus (crosses
+processes on this machine) and the camera server. It puts a new scene in front of the robot
+whenever the tomato has been picked and both arms are back home, or after `--scene-timeout`.
+Prints one JSON line with its ports when ready.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+import numpy as np
+
+from controller.endeffectors.bus import BusConfig
+from controller.robot_model import DEFAULT_MODEL
+from sim.hil import SimulatedRig
+from sim.scenebank import load_or_sample
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim.rig")
+    p.add_argument("--left", default="10001,10000", help="command,state ports of the left arm")
+    p.add_argument("--right", default="10003,10002", help="command,state ports of the right arm")
+    p.add_argument("--camera-port", type=int, default=10100)
+    p.add_argument("--can-interface", default="udp_multicast")
+    p.add_argument("--can-channel", default="239.74.163.2")
+    p.add_argument("--scenes", default="1000000:20", help="START:COUNT scene seeds, cycled")
+    p.add_argument("--scene-timeout", type=float, default=90.0)
+    args = p.parse_args(argv)
+    lc, ls = (int(x) for x in args.left.split(","))
+    rc, rs = (int(x) for x in args.right.split(","))
+    start, count = (int(x) for x in args.scenes.split(":"))
+    scenes = load_or_sample(list(range(start, start + count)))
+    rig = SimulatedRig(bus=BusConfig(interface=args.can_interface, channel=args.can_channel),
+                       ports=(lc, ls, rc, rs), camera_port=args.camera_port)
+    stop = {"flag": False}
+    signal.signal(signal.SIGTERM, lambda *a: stop.update(flag=True))
+    k = 0
+    rig.load(scenes[0])
+    since = time.monotonic()
+    print(json.dumps({"ready": True, "left": [rig.emu.left.command_port, rig.emu.left.state_port],
+                      "right": [rig.emu.right.command_port, rig.emu.right.state_port],
+                      "camera": rig.camera.port, "can": [args.can_interface, args.can_channel]}), flush=True)
+    home = DEFAULT_MODEL.home_dual()
+    try:
+        while not stop["flag"]:
+            time.sleep(0.1)
+            at_home = np.abs(rig.emu.shared.q - home).max() < np.radians(1.0)
+            if (rig.picked and at_home) or time.monotonic() - since > args.scene_timeout:
+                k += 1
+                with rig.emu.shared.lock:
+                    rig.emu.world.load_scene(scenes[k % count])
+                    rig.scene = scenes[k % count]
+                    rig.picked = False
+                since = time.monotonic()
+    finally:
+        rig.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

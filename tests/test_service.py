@@ -1,0 +1,170 @@
+"""The service as systemd runs it: notify protocol order, watchdog, SIGTERM, bad config/model, the unit."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch as th
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory):
+    from export.policy import export_policy
+    from sim.networks import PRESETS, build_actor_net
+    from sim.policies import save_actor
+
+    d = tmp_path_factory.mktemp("model")
+    th.manual_seed(0)
+    save_actor(build_actor_net("decoupled", "relative", PRESETS["cpu"]), d / "a.pt", "decoupled", "relative", "cpu")
+    export_policy(d / "a.pt", d / "policy.onnx")
+    return d / "policy.onnx"
+
+
+def free_ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+@pytest.fixture(scope="module")
+def rig():
+    p = free_ports(5)
+    group = f"239.74.{p[0] % 250}.{p[1] % 250}"
+    proc = subprocess.Popen([sys.executable, "-m", "sim.rig", "--left", f"{p[0]},{p[1]}", "--right", f"{p[2]},{p[3]}",
+                             "--camera-port", str(p[4]), "--can-channel", group, "--scenes", "1000000:3"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    line = proc.stdout.readline()
+    info = json.loads(line)
+    yield {"ports": p, "group": group, "info": info}
+    proc.terminate()
+    proc.wait(timeout=20)
+
+
+def write_config(tmp: Path, rig: dict, policy: Path, **extra) -> Path:
+    p = rig["ports"]
+    text = f"""
+[arms.left]
+host = "127.0.0.1"
+command_port = {p[0]}
+state_port = {p[1]}
+[arms.right]
+host = "127.0.0.1"
+command_port = {p[2]}
+state_port = {p[3]}
+[camera]
+port = {p[4]}
+[can]
+interface = "udp_multicast"
+channel = "{rig['group']}"
+[models]
+policy = "{policy}"
+[rates]
+realtime = false
+[records]
+path = "{tmp / 'records.sqlite'}"
+[service]
+idle_s = 0.2
+"""
+    for k, v in extra.items():
+        text += f"{k}\n" if v is None else ""
+    path = tmp / "harvester.toml"
+    path.write_text(text)
+    return path
+
+
+def test_notify_order_watchdog_and_sigterm(tmp_path, rig, policy_file):
+    cfg = write_config(tmp_path, rig, policy_file)
+    sock_path = str(tmp_path / "notify.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(sock_path)
+    srv.settimeout(0.5)
+    env = {**os.environ, "NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "1000000"}
+    proc = subprocess.Popen([sys.executable, "-m", "controller", "--config", str(cfg)], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    env["WATCHDOG_PID"] = str(proc.pid)
+    got: list[tuple[float, str]] = []
+    deadline = time.monotonic() + 90
+    sent_term = False
+    while time.monotonic() < deadline:
+        try:
+            msg = srv.recv(4096).decode()
+            got.append((time.monotonic(), msg))
+        except socket.timeout:
+            pass
+        if proc.poll() is not None:
+            break
+        pets = [m for _, m in got if "WATCHDOG=1" in m]
+        if not sent_term and len(pets) >= 3:
+            proc.send_signal(signal.SIGTERM)
+            sent_term = True
+    out = proc.communicate(timeout=30)[0]
+    srv.close()
+    msgs = [m for _, m in got]
+    assert proc.returncode == 0, out[-3000:]
+    ready = next(i for i, m in enumerate(msgs) if "READY=1" in m)
+    first_pet = next(i for i, m in enumerate(msgs) if "WATCHDOG=1" in m)
+    stopping = next(i for i, m in enumerate(msgs) if "STOPPING=1" in m)
+    assert ready < first_pet < stopping
+    assert any(m.startswith("STATUS=") for m in msgs)
+    assert "ready: policy" in out and "Traceback" not in out
+    # the harvest attempts were recorded
+    from controller.records import RecordStore
+
+    store = RecordStore(tmp_path / "records.sqlite")
+    assert len(store.attempts()) >= 1
+    store.close()
+
+
+def test_malformed_config_exits_2_with_one_line_per_problem(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[arms]\nbackend = "ftp"\nwheels = 4\n[rates]\nloop_hz = "fast"\n')
+    r = subprocess.run([sys.executable, "-m", "controller", "--config", str(bad)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2
+    lines = [x for x in r.stdout.splitlines() if "config:" in x]
+    assert len(lines) >= 3 and "Traceback" not in r.stdout + r.stderr
+    r = subprocess.run([sys.executable, "-m", "harvest", "config", "check", str(bad)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "arms.wheels: unknown key" in r.stderr
+
+
+def test_corrupt_model_exits_2(tmp_path, rig, policy_file):
+    bad = tmp_path / "policy.onnx"
+    data = bytearray(policy_file.read_bytes())
+    data[100] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    shutil.copy(policy_file.with_suffix(".json"), tmp_path / "policy.json")
+    cfg = write_config(tmp_path, rig, bad)
+    r = subprocess.run([sys.executable, "-m", "controller", "--config", str(cfg)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "SHA-256" in r.stdout
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+def test_unit_verifies_and_is_hardened(tmp_path):
+    unit = (ROOT / "systemd" / "harvester.service").read_text()
+    unit = unit.replace("/opt/harvester/.venv/bin/python", sys.executable).replace("User=harvester\n", "") \
+               .replace("Group=harvester\n", "")
+    path = tmp_path / "harvester.service"
+    path.write_text(unit)
+    r = subprocess.run(["systemd-analyze", "verify", str(path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(ROOT / "systemd" / "harvester.service")],
+                       capture_output=True, text=True, timeout=60)
+    level = float(r.stdout.split("Overall exposure level for harvester.service:")[1].split()[0])
+    assert level <= 4.5
