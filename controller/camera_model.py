@@ -59,12 +59,11 @@ def project(points: np.ndarray, intr: Intrinsics, cam_to_robot: np.ndarray) -> t
 
 def backproject(depth_m: np.ndarray, intr: Intrinsics, mask: np.ndarray | None = None) -> np.ndarray:
     """Camera-frame points (N, 3) of the valid (finite, > 0) depth pixels, optionally masked."""
-    h, w = depth_m.shape
-    vs, us = np.mgrid[0:h, 0:w]
     valid = np.isfinite(depth_m) & (depth_m > 0)
     if mask is not None:
         valid &= mask
-    z = depth_m[valid]
-    x = (us[valid] - intr.cx) * z / intr.fx
-    y = (vs[valid] - intr.cy) * z / intr.fy
+    vs, us = np.nonzero(valid)
+    z = depth_m[vs, us]
+    x = (us - intr.cx) * z / intr.fx
+    y = (vs - intr.cy) * z / intr.fy
     return np.stack([x, y, z], axis=1)

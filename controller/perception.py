@@ -134,19 +134,26 @@ def fit_tomato(points: np.ndarray, cfg: PerceptionConfig, rng: np.random.Generat
     n = len(points)
     if n < cfg.min_tomato_points:
         return None
-    best, best_in = None, None
     lo, hi = cfg.tomato_radius
-    for _ in range(cfg.ransac_iters):
-        idx = rng.choice(n, 4, replace=False)
-        try:
-            c, r = fit_sphere_algebraic(points[idx])
-        except np.linalg.LinAlgError:
-            continue
-        if not (lo <= r <= hi):
-            continue
-        inl = np.abs(np.linalg.norm(points - c, axis=1) - r) < cfg.sphere_inlier
-        if best_in is None or inl.sum() > best_in.sum():
-            best, best_in = (c, r), inl
+    # all RANSAC hypotheses at once: spheres through 4 random points (|p|² = 2p·c + k)
+    idx = np.stack([rng.choice(n, 4, replace=False) for _ in range(cfg.ransac_iters)])
+    q = points[idx]  # (iters, 4, 3)
+    a = np.concatenate([2 * q, np.ones(q.shape[:2] + (1,))], axis=2)
+    b = np.sum(q * q, axis=2)
+    det_ok = np.abs(np.linalg.det(a)) > 1e-12
+    sol = np.zeros((len(a), 4))
+    sol[det_ok] = np.linalg.solve(a[det_ok], b[det_ok][..., None])[..., 0]
+    c = sol[:, :3]
+    r = np.sqrt(np.maximum(sol[:, 3] + np.sum(c * c, axis=1), 0.0))
+    ok = det_ok & (r >= lo) & (r <= hi)
+    best, best_in = None, None
+    if ok.any():
+        sub = points if n <= 600 else points[rng.choice(n, 600, replace=False)]
+        d = np.abs(np.linalg.norm(sub[None, :, :] - c[ok][:, None, :], axis=2) - r[ok][:, None])
+        k = int(np.argmax((d < cfg.sphere_inlier).sum(axis=1)))
+        cb, rb = c[ok][k], r[ok][k]
+        best = (cb, rb)
+        best_in = np.abs(np.linalg.norm(points - cb, axis=1) - rb) < cfg.sphere_inlier
     if best is None or best_in.sum() < cfg.min_tomato_points:
         return None
     c, r = fit_sphere_algebraic(points[best_in])
@@ -162,18 +169,21 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
     n = len(points)
     if n < cfg.min_branch_points:
         return None
+    pairs = np.stack([rng.choice(n, 2, replace=False) for _ in range(cfg.ransac_iters)])
+    d = points[pairs[:, 1]] - points[pairs[:, 0]]
+    length = np.linalg.norm(d, axis=1)
+    keep = length >= 0.02
     best_in = None
-    for _ in range(cfg.ransac_iters):
-        i, j = rng.choice(n, 2, replace=False)
-        d = points[j] - points[i]
-        if np.linalg.norm(d) < 0.02:
-            continue
-        d /= np.linalg.norm(d)
-        v = points - points[i]
-        dist = np.linalg.norm(v - np.outer(v @ d, d), axis=1)
-        inl = dist < cfg.line_inlier
-        if best_in is None or inl.sum() > best_in.sum():
-            best_in = inl
+    if keep.any():
+        d = d[keep] / length[keep][:, None]
+        p0 = points[pairs[keep, 0]]
+        sub = points if n <= 600 else points[rng.choice(n, 600, replace=False)]
+        v = sub[None, :, :] - p0[:, None, :]
+        along = np.einsum("hnk,hk->hn", v, d)
+        dist = np.linalg.norm(v - along[..., None] * d[:, None, :], axis=2)
+        k = int(np.argmax((dist < cfg.line_inlier).sum(axis=1)))
+        w = points - p0[k]
+        best_in = np.linalg.norm(w - np.outer(w @ d[k], d[k]), axis=1) < cfg.line_inlier
     if best_in is None or best_in.sum() < cfg.min_branch_points:
         return None
     p = points[best_in]

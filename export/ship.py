@@ -40,14 +40,31 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
     out_dir.mkdir(parents=True, exist_ok=True)
     pt = out_dir / f"{name}.pt"
     save_actor(actor.net, pt, arch, layout, preset)
+    import csv
+    import re
+
+    steps, wall = state["steps"], state["wall_s"]
+    m = re.search(r"model-(\d+)\.zip$", checkpoint)
+    if m:  # a periodic snapshot: its step and the wall time of that step's evaluation row
+        steps = int(m.group(1))
+        for row in csv.DictReader((run_dir / "eval.csv").open()):
+            if int(row["step"]) == steps:
+                wall = float(row["wall_s"])
+    elif checkpoint == "best.zip":
+        steps = state.get("best_step", steps)
+    val = {}
+    if (run_dir / "eval.csv").exists():
+        for row in csv.DictReader((run_dir / "eval.csv").open()):
+            if int(row["step"]) == steps:
+                val = {k: float(v) for k, v in row.items() if v not in ("", None) and k != "step"}
     trained = {
         "command": f"harvest train --arch {arch} --preset {preset} --layout {layout} --seed {arch_info['seed']} "
-                   f"--steps {state['steps']}",
+                   f"--steps {steps}",
         "seed": arch_info["seed"],
-        "steps": state["steps"],
-        "wall_s": round(state["wall_s"], 1),
-        "checkpoint": checkpoint if checkpoint != "best.zip" else
-        f"best.zip: best validation success ({state.get('best')}) at step {state.get('best_step')}",
+        "steps": steps,
+        "wall_s": round(wall, 1),
+        "checkpoint": checkpoint,
+        "validation_at_checkpoint": val,
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + ", 2 CPU cores, no GPU",
         "algorithm": "SAC (stable-baselines3 2.9.2) with IK demonstrations in the replay buffer and "
                      "sensing/actuation randomisation (sim/env.py RobustConfig.training)",
