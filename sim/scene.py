@@ -78,11 +78,14 @@ class Scene:
         """Rebuild a scene; raises ValueError with the offending key on malformed input."""
         if not isinstance(d, dict):
             raise ValueError("scene must be a JSON object")
+        obs_in = d.get("obstacles", [])
+        if not isinstance(obs_in, list) or not all(isinstance(o, dict) for o in obs_in):
+            raise ValueError("malformed scene: obstacles must be a list of objects")
         try:
-            obstacles = [Obstacle(**{k: _tuple(v) for k, v in o.items()}) for o in d.get("obstacles", [])]
+            obstacles = [Obstacle(**{k: _tuple(v) for k, v in o.items()}) for o in obs_in]
             kw = {k: _tuple(v) for k, v in d.items() if k != "obstacles"}
             scene = cls(obstacles=obstacles, **kw)
-        except TypeError as exc:
+        except (TypeError, AttributeError) as exc:
             raise ValueError(f"malformed scene: {exc}") from None
         _validate(scene)
         return scene
@@ -93,6 +96,8 @@ def _tuple(v):
 
 
 def _validate(s: Scene) -> None:
+    if isinstance(s.seed, bool) or not isinstance(s.seed, int):
+        raise ValueError("malformed scene: seed must be an integer")
     for name in ("tomato_center", "branch_start", "branch_end", "branch_point", "tomato_approach", "branch_approach"):
         v = getattr(s, name)
         if not (isinstance(v, tuple) and len(v) == 3 and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)):
@@ -103,5 +108,9 @@ def _validate(s: Scene) -> None:
             raise ValueError(f"malformed scene: {name} must be a positive number of metres below 1")
     if s.tomato_arm not in ("left", "right"):
         raise ValueError("malformed scene: tomato_arm must be 'left' or 'right'")
-    if s.goal_q and len(s.goal_q) != 12:
-        raise ValueError("malformed scene: goal_q must hold 12 joint values")
+    if not isinstance(s.goal_q, tuple) or (s.goal_q and (len(s.goal_q) != 12 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in s.goal_q))):
+        raise ValueError("malformed scene: goal_q must hold 12 finite joint values")
+    for o in s.obstacles:
+        if o.shape not in ("cylinder", "box", "sphere") or not isinstance(o.size, tuple):
+            raise ValueError(f"malformed scene: obstacle {o.name!r} has a bad shape or size")
