@@ -225,7 +225,10 @@ class Harvester:
                 q, age, states = self._joints()
                 s_l, s_r = states["left"], states["right"]
             with timer.phase("observe"):
-                obs = self.builder.build(q, target.tomato_center, target.branch_point, tomato_arm)
+                # the policy sees the commanded joints (the integrator the deltas act on, as in training);
+                # the measured ones drive the guard's tracking check and the arrival test
+                q_obs = guard.q_cmd if guard.q_cmd is not None else q
+                obs = self.builder.build(q_obs, target.tomato_center, target.branch_point, tomato_arm)
             with timer.phase("infer"):
                 t_inf = time.monotonic()
                 a = np.asarray(self.policy(obs), dtype=float)
@@ -242,7 +245,10 @@ class Harvester:
                 try:
                     self.arms.command(q_s)
                 except DriverError as exc:
-                    state["status"] = Status.HALT_LINK_LOST
+                    now = self.arms.states().values()
+                    state["status"] = (Status.HALT_ESTOP if any(s.estop for s in now) else
+                                       Status.HALT_PROTECTIVE_STOP if any(s.protective_stop for s in now) else
+                                       Status.HALT_LINK_LOST)
                     att.statuses["driver_error"] = str(exc)
                     return False
             att.statuses[status.value] = att.statuses.get(status.value, 0) + 1

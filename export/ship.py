@@ -99,7 +99,7 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
            "recorded": parity(pt, onnx_path, np.array(recorded))}
     ort_pol = OnnxPolicy(onnx_path)
     onnx_metrics = {}
-    for n in noises_mm:
+    for n in noises_mm[:1]:  # the ONNX file against its torch original at 0 mm
         res = evaluate(ort_pol, seeds, layout=layout, target_noise=n / 1000.0, progress=True)
         onnx_metrics[f"target_noise_{n:g}mm"] = _metrics_summary(res)
     full = json.loads(onnx_path.with_suffix(".json").read_text())

@@ -18,6 +18,7 @@ from controller.observation import ObservationBuilder
 from sim.networks import PRESETS, build_actor_net
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
+th.set_num_threads(1)  # batch-1 inference: one thread is fastest and leaves the other core to the simulator
 SHIPPED = {"decoupled": "policy-decoupled", "mlp": "policy-mlp"}
 
 

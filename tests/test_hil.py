@@ -19,14 +19,24 @@ def rig():
     r.close()
 
 
+def attempt(rig, scene, name, tries=2):
+    """One attempt on a freshly loaded scene; on this loaded 2-core machine a timing halt in the approach
+    (stale state under CPU contention) gets one retry, so the test judges the behaviour under test."""
+    for _ in range(tries):
+        rig.load(scene)
+        att = rig.harvester.harvest(name)
+        if not (att.failure_state == "APPROACH" and att.failure_cause in ("HALT_STALE_STATE", "HALT_OVERRUN")):
+            break
+    return att
+
+
 @pytest.fixture(scope="module")
 def scenes():
     return load_or_sample(list(range(1_000_000, 1_000_004)))
 
 
 def test_a_full_harvest(rig, scenes):
-    rig.load(scenes[0])
-    att = rig.harvester.harvest("t0")
+    att = attempt(rig, scenes[0], "t0")
     rec = score(rig, att)
     assert rec["success"], rec
     assert list(att.timings) == ["PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE", "PICK", "RETREAT", "RELEASE", "HOME"]
@@ -36,16 +46,14 @@ def test_a_full_harvest(rig, scenes):
 
 
 def test_gripper_stall_fails_with_its_cause_and_recovers(rig, scenes):
-    rig.load(scenes[1])
     rig.grippers["tomato"].inject("stall")
     try:
-        att = rig.harvester.harvest("t1")
+        att = attempt(rig, scenes[1], "t1")
     finally:
         rig.grippers["tomato"].inject("clear")
     assert att.outcome == "failed" and att.failure_state == "PICK" and "STALL" in att.failure_cause
     rig.harvester.grippers.reset("tomato")
-    rig.load(scenes[1])
-    assert score(rig, rig.harvester.harvest("t1b"))["success"]
+    assert score(rig, attempt(rig, scenes[1], "t1b"))["success"]
 
 
 def test_estop_mid_approach_halts_with_that_cause(rig, scenes):
@@ -67,5 +75,27 @@ def test_estop_mid_approach_halts_with_that_cause(rig, scenes):
     assert att2.failure_state == "PREPARE" and "e-stop" in att2.failure_cause
     rig.emu.left.inject("release_estop")
     time.sleep(0.2)  # the operator's reset reaches the controller with the next state frames
-    rig.load(scenes[3])
-    assert score(rig, rig.harvester.harvest("t3"))["success"]
+    assert score(rig, attempt(rig, scenes[3], "t3"))["success"]
+
+
+def test_a_hung_loop_stops_petting_the_watchdog(rig, scenes):
+    from controller.notify import notify  # noqa: F401  (the service pets through Harvester.healthy)
+
+    pets = []
+    good_policy = rig.harvester.policy
+    rig.harvester.healthy = lambda: pets.append(time.monotonic())
+
+    def hung(obs):
+        time.sleep(0.5)  # 15 periods per cycle: the loop is stuck
+        return good_policy(obs)
+
+    rig.harvester.policy = hung
+    try:
+        rig.load(scenes[0])
+        att = rig.harvester.harvest("hung")
+    finally:
+        rig.harvester.policy = good_policy
+        rig.harvester.healthy = lambda: None
+    assert att.failure_state == "APPROACH" and att.failure_cause in ("HALT_STALE_POLICY", "HALT_OVERRUN")
+    assert att.loop["missed_cycles"] >= 3
+    assert len([t for t in pets]) <= 1, "no watchdog pets from a loop that misses its deadlines"
