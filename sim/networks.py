@@ -47,15 +47,20 @@ def _mlp(n_in: int, widths: list[int], act=nn.ReLU) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _register_parts(module: nn.Module, layout_name: str):
+    """Give `module` the index buffers idx_t / idx_b / idx_c of the layout's three parts."""
+    lay = get_layout(layout_name)
+    for name, part in (("idx_t", lay.tomato_part), ("idx_b", lay.branch_part), ("idx_c", lay.collision_part)):
+        module.register_buffer(name, th.tensor(part, dtype=th.long), persistent=False)
+    return lay
+
+
 class DecoupledActorNet(nn.Module):
     """Observation → (mean, log_std) of the 12 role-ordered joint actions."""
 
     def __init__(self, layout_name: str, decoupling: int, integration: int) -> None:
         super().__init__()
-        lay = get_layout(layout_name)
-        self.register_buffer("idx_t", th.tensor(lay.tomato_part, dtype=th.long), persistent=False)
-        self.register_buffer("idx_b", th.tensor(lay.branch_part, dtype=th.long), persistent=False)
-        self.register_buffer("idx_c", th.tensor(lay.collision_part, dtype=th.long), persistent=False)
+        lay = _register_parts(self, layout_name)
         self.f_t = _mlp(len(lay.tomato_part), [decoupling])
         self.f_b = _mlp(len(lay.branch_part), [decoupling])
         self.f_c = _mlp(len(lay.collision_part), [decoupling])
@@ -91,10 +96,7 @@ class DecoupledQNet(nn.Module):
 
     def __init__(self, layout_name: str, decoupling: int, integration: int) -> None:
         super().__init__()
-        lay = get_layout(layout_name)
-        self.register_buffer("idx_t", th.tensor(lay.tomato_part, dtype=th.long), persistent=False)
-        self.register_buffer("idx_b", th.tensor(lay.branch_part, dtype=th.long), persistent=False)
-        self.register_buffer("idx_c", th.tensor(lay.collision_part, dtype=th.long), persistent=False)
+        lay = _register_parts(self, layout_name)
         self.f_t = _mlp(len(lay.tomato_part) + 12, [decoupling])
         self.f_b = _mlp(len(lay.branch_part) + 12, [decoupling])
         self.f_c = _mlp(len(lay.collision_part) + 12, [decoupling])

@@ -6,7 +6,6 @@ fingerprint against the current robot model and observation layout; a mismatch i
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Callable
@@ -15,19 +14,12 @@ import numpy as np
 import torch as th
 
 from controller.observation import ObservationBuilder
+from controller.runtime import sha256_file  # noqa: F401  (re-exported for export/ship.py)
 from sim.networks import PRESETS, build_actor_net
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
 th.set_num_threads(1)  # batch-1 inference: one thread is fastest and leaves the other core to the simulator
 SHIPPED = {"decoupled": "policy-decoupled", "mlp": "policy-mlp"}
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def save_actor(net, path: Path, arch: str, layout: str, preset: str, extra: dict | None = None) -> None:
