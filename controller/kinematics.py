@@ -100,7 +100,10 @@ class ArmKinematics:
 
     def jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Geometric Jacobian of the TCP (..., 6, 6) (rows: v, w) and the TCP frame (..., 4, 4)."""
-        frames = self.link_frames(q)
+        return self.jacobian_from_frames(self.link_frames(q))
+
+    def jacobian_from_frames(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`jacobian` from link frames already computed (..., 6, 4, 4), in whatever frame they are given."""
         tcp_pos = frames[..., 5, :3, 3] + self.tool_length * frames[..., 5, :3, 2]
         axes = frames[..., :, :3, 2]  # joint i rotates about z of link frame i
         origins = frames[..., :, :3, 3]

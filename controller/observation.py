@@ -44,6 +44,11 @@ class ObservationLayout:
     def size(self) -> int:
         return len(self.names)
 
+    @property
+    def hint_indices(self) -> list[int]:
+        """Where the IK hint (both arms, role order, action units) sits in the observation."""
+        return [i for i, n in enumerate(self.names) if ".ik_hint[" in n]
+
     def fingerprint(self) -> str:
         blob = json.dumps([self.name, self.names, self.tomato_part, self.branch_part, self.collision_part]).encode()
         return hashlib.sha256(blob).hexdigest()
@@ -139,23 +144,24 @@ class ObservationBuilder:
             else:
                 err = diff - np.dot(diff, approach) * approach  # offset of the point from the line
                 err = err / 0.05
-            hint = self.ik_hint(arm, q[arm], target)
+            hint = self.ik_hint(arm, q[arm], target, frames=frames)
             out += [q[arm] / math.pi, tcp, approach, diff, [dist], err, frames[2, :3, 3], frames[4, :3, 3], hint]
         out += [[1.0 if tomato_arm == "left" else -1.0], tomato, branch]
         return np.concatenate([np.ravel(v) for v in out]).astype(np.float32)
 
     def ik_hint(self, arm: str, q6: np.ndarray, target: np.ndarray, w: float = 0.3, lam: float = 0.05,
-                reach: float = 0.05) -> np.ndarray:
+                reach: float = 0.05, frames: np.ndarray | None = None) -> np.ndarray:
         """A damped least-squares joint step towards `target` while pointing the tool at it, in action units.
 
         Task error: the position error (clipped to `reach` m) and `w`·(approach × unit vector to the
         target); the DLS step is divided by Δmax and scaled into [-1, 1] with one common factor.
-        Near the target (< 1 cm) only the position term remains.
+        Near the target (< 1 cm) only the position term remains. Everything is in the robot frame;
+        `frames` are the arm's link frames there when the caller has them already.
         """
-        inv = np.linalg.inv(self.kin.bases[arm])
-        jac, tcp = self.kin.arm.jacobian(q6)
-        t_b = inv[:3, :3] @ target + inv[:3, 3]
-        e = t_b - tcp[:3, 3]
+        if frames is None:
+            frames = self.kin.link_frames(arm, q6)
+        jac, tcp = self.kin.arm.jacobian_from_frames(frames)
+        e = target - tcp[:3, 3]
         d = float(np.linalg.norm(e))
         ep = e * min(1.0, reach / max(d, 1e-9))
         er = np.cross(tcp[:3, 2], e / d) if d > 0.01 else np.zeros(3)

@@ -35,8 +35,7 @@ def export_policy(src: Path, dst: Path, card: dict | None = None) -> dict:
     """Export the actor file `src` (.pt) to `dst` (.onnx) and write the card `dst.json`."""
     pol = TorchActorPolicy(src)
     model = DeterministicActor(pol.net).eval()
-    n = pol.net_obs_size if hasattr(pol, "net_obs_size") else _obs_size(pol)
-    example = th.zeros(2, n)
+    example = th.zeros(2, _obs_size(pol))
     dst.parent.mkdir(parents=True, exist_ok=True)
     batch = th.export.Dim("batch", min=1, max=65536)
     th.onnx.export(model, (example,), str(dst), input_names=["obs"], output_names=["action"],

@@ -52,7 +52,7 @@ class SharedWorld:
 
     def __init__(self, world=None) -> None:
         self.world = world
-        self.q = np.concatenate([DEFAULT_MODEL.home_dual()])
+        self.q = DEFAULT_MODEL.home_dual().copy()
         self.lock = threading.Lock()
 
     def set_arm(self, arm: str, q6: np.ndarray) -> list:

@@ -211,8 +211,7 @@ class DualArmHarvestEnv(gym.Env):
     # ------------------------------------------------------------------ demonstrations
     def demo_actions(self) -> np.ndarray:
         """Role-ordered actions in [-1, 1] that follow the scene's IK demonstration path."""
-        path = self.sampler.plan(self.scene)
-        self.world.load_scene(self.scene)
+        path = self.sampler.plan(self.scene)  # leaves this scene loaded in the world
         if path is None:
             raise RuntimeError(f"scene {self.scene.seed} has no IK demonstration")
         deltas = np.diff(path, axis=0) / self.task.dq_max

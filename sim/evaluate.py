@@ -35,7 +35,6 @@ def run_episode(env: DualArmHarvestEnv, policy: Policy, seed: int, target_noise:
         steps += 1
         done = term or trunc
     tr = env.trace
-    q_path = 0.0
     zone_t = [m["theta"] for m in tr if m["zone_tomato"]]
     zone_d = [m["d_line"] for m in tr if m["zone_branch"]]
     ok_steps = sum(m["ok_tomato"] for m in tr if m["zone_tomato"]) + sum(m["ok_branch"] for m in tr if m["zone_branch"])

@@ -143,7 +143,7 @@ def hint_policy(layout: str = "relative"):
     """The scripted Jacobian-hint controller (a baseline and a test double): follow the obs's ik_hint."""
     from controller.observation import get_layout
 
-    idx = [i for i, n in enumerate(get_layout(layout).names) if n.endswith("ik_hint[0]") or "ik_hint" in n]
+    idx = get_layout(layout).hint_indices
 
     def act(obs):
         return np.asarray(obs)[idx]

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -161,7 +160,7 @@ def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]
     added = 0
     envs = [DualArmHarvestEnv(EnvConfig(layout=args.layout)),
             DualArmHarvestEnv(EnvConfig(layout=args.layout, robust=RobustConfig.training()))]
-    hint_idx = [i for i, n in enumerate(envs[0].obs_builder.layout.names) if "ik_hint" in n]
+    hint_idx = envs[0].obs_builder.layout.hint_indices
     for ep in range(n_episodes):
         env = envs[ep % 2] if args.demo_source == "hint" else envs[0]
         seed = int(rng.integers(0, VALIDATION_SEEDS[0]))
@@ -399,6 +398,3 @@ def load_actor(path: str | Path):
     actor.eval()
     return actor, model.policy
 
-
-def math_deg(v: float) -> float:
-    return math.degrees(v)
