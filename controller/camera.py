@@ -85,6 +85,9 @@ class SocketCamera:
             t = np.array(head["cam_to_robot"], dtype=float)
             if t.shape != (4, 4):
                 raise CameraError("camera extrinsic is not 4x4")
+        except CameraError:
+            self.close()  # the next request starts on a fresh connection
+            raise
         except (OSError, ValueError, KeyError, TypeError) as exc:
             self.close()
             raise CameraError(f"bad frame from the camera: {exc}") from None

@@ -89,7 +89,7 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
     },
     "service": {
         "max_attempts": Key(int, 0, "stop after this many attempts (0 = run until stopped)", rng(0, 10**9)),
-        "idle_s": Key(float, 2.0, "wait between attempts when nothing is in view", rng(0.0, 3600.0)),
+        "idle_s": Key(float, 2.0, "pause between attempts (s)", rng(0.0, 3600.0)),
     },
 }
 

@@ -78,7 +78,7 @@ class Harvester:
                  on_status: Callable[[str], None] | None = None, healthy: Callable[[], None] | None = None) -> None:
         self.arms, self.grippers, self.camera, self.policy = arms, grippers, camera, policy
         self.localizer_factory = localizer_factory
-        self.segment = segment  # rgb → class mask; None = use the mask the simulator sends
+        self.segment = segment  # (rgb, depth) → class mask; None = use the mask the simulator sends
         self.cfg = config or HarvestConfig()
         self.kin = DualArmKinematics()
         self.builder = ObservationBuilder(layout, self.kin)
@@ -188,7 +188,7 @@ class Harvester:
             raise AttemptFailed("PERCEIVE", f"camera: {exc}") from None
         if self.segment is not None:
             ts = time.perf_counter()
-            mask = self.segment(frame.rgb)
+            mask = self.segment(frame.rgb, frame.depth_mm)
             att.phases["segment_ms"] = 1000 * (time.perf_counter() - ts)
         elif frame.mask is not None:
             mask = frame.mask

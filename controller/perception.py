@@ -26,7 +26,8 @@ CLASS_TOMATO, CLASS_BRANCH = 1, 2
 
 @dataclass(frozen=True)
 class PerceptionConfig:
-    voxel: float = 0.003  # m
+    voxel: float = 0.005  # m, tomato points (a 5 cm sphere keeps ~600 surface voxels)
+    branch_voxel: float = 0.003  # m, branch points (a 12 mm stem needs the finer grid)
     outlier_neighbors: int = 16
     outlier_std: float = 2.0
     cluster_eps: float = 0.012  # m
@@ -87,12 +88,12 @@ def _to_robot(points: np.ndarray, cam_to_robot: np.ndarray) -> np.ndarray:
     return points @ cam_to_robot[:3, :3].T + cam_to_robot[:3, 3]
 
 
-def _clean(points: np.ndarray, cfg: PerceptionConfig) -> list[np.ndarray]:
-    """Down-sample, drop statistical outliers and split into DBSCAN clusters (largest first)."""
+def _clean(points: np.ndarray, cfg: PerceptionConfig, voxel: float) -> list[np.ndarray]:
+    """Down-sample to `voxel` m, drop statistical outliers and split into DBSCAN clusters (largest first)."""
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pc = pc.voxel_down_sample(cfg.voxel)
+    pc = pc.voxel_down_sample(voxel)
     if len(pc.points) >= cfg.outlier_neighbors + 1:
         pc, _ = pc.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std)
     pts = np.asarray(pc.points)
@@ -136,7 +137,7 @@ def fit_tomato(points: np.ndarray, cfg: PerceptionConfig, rng: np.random.Generat
         return None
     lo, hi = cfg.tomato_radius
     # all RANSAC hypotheses at once: spheres through 4 random points (|p|² = 2p·c + k)
-    idx = np.stack([rng.choice(n, 4, replace=False) for _ in range(cfg.ransac_iters)])
+    idx = rng.integers(0, n, (cfg.ransac_iters, 4))  # a repeated point makes a singular system: skipped
     q = points[idx]  # (iters, 4, 3)
     a = np.concatenate([2 * q, np.ones(q.shape[:2] + (1,))], axis=2)
     b = np.sum(q * q, axis=2)
@@ -169,7 +170,7 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
     n = len(points)
     if n < cfg.min_branch_points:
         return None
-    pairs = np.stack([rng.choice(n, 2, replace=False) for _ in range(cfg.ransac_iters)])
+    pairs = rng.integers(0, n, (cfg.ransac_iters, 2))  # a repeated point gives length 0: skipped
     d = points[pairs[:, 1]] - points[pairs[:, 0]]
     length = np.linalg.norm(d, axis=1)
     keep = length >= 0.02
@@ -177,7 +178,7 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
     if keep.any():
         d = d[keep] / length[keep][:, None]
         p0 = points[pairs[keep, 0]]
-        sub = points if n <= 600 else points[rng.choice(n, 600, replace=False)]
+        sub = points if n <= 400 else points[rng.choice(n, 400, replace=False)]
         v = sub[None, :, :] - p0[:, None, :]
         along = np.einsum("hnk,hk->hn", v, d)
         dist = np.linalg.norm(v - along[..., None] * d[:, None, :], axis=2)
@@ -223,9 +224,11 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
 class Localizer:
     """Turns (depth, class mask) frames into a `Target` or a `NoTarget`."""
 
-    def _disk_consistent(self, fit: dict, tomato_px: np.ndarray) -> bool:
-        """The fitted sphere's image disk must be mostly tomato in the mask (occlusion allowed), and
-        the tomato pixels right around it must not extend far beyond it."""
+    def _disk_consistent(self, fit: dict, tomato_px: np.ndarray, depth: np.ndarray) -> bool:
+        """The fitted sphere must agree with the image: inside its projected disk the camera must not
+        see *through* it (depth well behind the sphere's front on non-tomato pixels; leaves in front
+        of it are fine, so occluded fruit passes), some of the disk must be tomato, and the tomato
+        pixels right around the disk must not extend far beyond it."""
         inv = np.linalg.inv(self.cam_to_robot)
         c = inv[:3, :3] @ fit["center"] + inv[:3, 3]
         if c[2] <= 0:
@@ -234,12 +237,25 @@ class Localizer:
         u = self.intr.fx * c[0] / c[2] + self.intr.cx
         v = self.intr.fy * c[1] / c[2] + self.intr.cy
         h, w = tomato_px.shape
-        vs, us = np.ogrid[0:h, 0:w]
+        x0, x1 = int(max(0, np.floor(u - 1.6 * rad))), int(min(w, np.ceil(u + 1.6 * rad) + 1))
+        y0, y1 = int(max(0, np.floor(v - 1.6 * rad))), int(min(h, np.ceil(v + 1.6 * rad) + 1))
+        if x0 >= x1 or y0 >= y1:
+            return False
+        tomato_px, depth = tomato_px[y0:y1, x0:x1], depth[y0:y1, x0:x1]  # the disk and its ring only
+        vs, us = np.ogrid[y0:y1, x0:x1]
         r2 = (us - u) ** 2 + (vs - v) ** 2
-        inside = int(tomato_px[r2 <= rad**2].sum())
+        inside = r2 <= (0.9 * rad) ** 2
+        n_in = int(inside.sum())
+        if n_in == 0:
+            return False
+        rho2 = r2[inside] * (c[2] / self.intr.fx) ** 2  # m², lateral offset from the centre
+        front = c[2] - np.sqrt(np.maximum(fit["radius"] ** 2 - rho2, 0.0))
+        d_in = depth[inside]
+        through = (d_in > front + 0.015) & ~tomato_px[inside]
+        seen_tomato = int(tomato_px[inside].sum())
         ring = int(tomato_px[(r2 > (1.15 * rad) ** 2) & (r2 <= (1.6 * rad) ** 2)].sum())
         area = np.pi * rad**2
-        return inside >= 0.3 * area and ring <= 0.3 * area
+        return int(through.sum()) <= 0.15 * n_in and seen_tomato >= 0.08 * n_in and ring <= 0.3 * area
 
     def __init__(self, intrinsics: Intrinsics, cam_to_robot: np.ndarray, config: PerceptionConfig | None = None) -> None:
         self.intr = intrinsics
@@ -264,9 +280,9 @@ class Localizer:
         pts_t = _to_robot(backproject(d, self.intr, tom_px), self.cam_to_robot)
         if len(pts_t) < cfg.min_tomato_points:
             return NoTarget(f"only {len(pts_t)} tomato points with depth")
-        fits = [f for f in (fit_tomato(c, cfg, rng) for c in _clean(pts_t, cfg)) if f is not None]
+        fits = [f for f in (fit_tomato(c, cfg, rng) for c in _clean(pts_t, cfg, cfg.voxel)) if f is not None]
         good = [f for f in fits if f["rms"] <= cfg.max_sphere_rms and f["inliers"] >= 0.6 * f["points"]
-                and self._disk_consistent(f, tom_px)]
+                and self._disk_consistent(f, tom_px, d)]
         if not good:
             return NoTarget("no tomato cluster fits a sphere of plausible radius")
         cam = self.cam_to_robot[:3, 3]
@@ -278,7 +294,7 @@ class Localizer:
         near = pts_b[np.linalg.norm(pts_b - tomato["center"], axis=1) < cfg.branch_search]
         if len(near) < cfg.min_branch_points:
             return NoTarget(f"only {len(near)} branch points near the tomato")
-        clusters = _clean(near, cfg)
+        clusters = _clean(near, cfg, cfg.branch_voxel)
         branch = None
         for c in clusters:
             branch = fit_branch_axis(c, cam, cfg, rng)

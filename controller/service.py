@@ -53,6 +53,12 @@ def build(cfg: dict):
 
     policy = OnnxPolicy(cfg["models"]["policy"])
     models = {"policy": cfg["models"]["policy"], "policy_sha256": policy.card.get("sha256")}
+    segment = None
+    if cfg["models"].get("segmenter"):
+        from controller.segmentation import OnnxSegmenter
+
+        segment = OnnxSegmenter(cfg["models"]["segmenter"])
+        models.update(segmenter=cfg["models"]["segmenter"], segmenter_sha256=segment.card.get("sha256"))
     backend = load_backend(cfg["arms"]["backend"])
     arms = DualArmDriver(*(backend(host=cfg["arms"][a]["host"], command_port=cfg["arms"][a]["command_port"],
                                    state_port=cfg["arms"][a]["state_port"], name=a,
@@ -63,7 +69,7 @@ def build(cfg: dict):
     cam = cfg["camera"]
     camera = (SocketCamera(cam["host"], cam["port"]) if cam["backend"] == "socket"
               else RealSenseCamera(np.array(cam["extrinsic"], dtype=float)))
-    return policy, models, arms, grippers, camera
+    return policy, models, arms, grippers, camera, segment
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     from controller.runtime import ModelError
 
     try:
-        policy, models, arms, grippers, camera = build(cfg)
+        policy, models, arms, grippers, camera, segment = build(cfg)
     except ModelError as exc:
         log.error("model: %s", exc)
         notify("STATUS=refused model")
@@ -121,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                                            max_policy_age=s["max_policy_age_s"],
                                            max_tracking_error=s["max_tracking_error_rad"]))
     wd = Watchdog()
-    harvester = Harvester(arms, grippers, camera, policy, Localizer, layout=policy.layout, config=hc,
+    harvester = Harvester(arms, grippers, camera, policy, Localizer, segment=segment, layout=policy.layout, config=hc,
                           models=models, on_status=lambda st: notify(f"STATUS={st}"), healthy=wd.pet)
     store = RecordStore(cfg["records"]["path"])
     notify("READY=1", "STATUS=ready")
@@ -137,11 +143,11 @@ def main(argv: list[str] | None = None) -> int:
                      if att.failure_cause else "")
             if cfg["service"]["max_attempts"] and n >= cfg["service"]["max_attempts"]:
                 break
-            if att.outcome != "success":
-                t_end = time.monotonic() + cfg["service"]["idle_s"]
-                while time.monotonic() < t_end and not stop["flag"]:
-                    wd.pet()
-                    time.sleep(0.05)
+            # a pause between attempts: the plant settles, the platform may move on
+            t_end = time.monotonic() + cfg["service"]["idle_s"]
+            while time.monotonic() < t_end and not stop["flag"]:
+                wd.pet()
+                time.sleep(0.05)
             harvester.stop_requested = stop["flag"]
     finally:
         notify("STOPPING=1", "STATUS=stopping")

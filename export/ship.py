@@ -57,17 +57,24 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
         for row in csv.DictReader((run_dir / "eval.csv").open()):
             if int(row["step"]) == steps:
                 val = {k: float(v) for k, v in row.items() if v not in ("", None) and k != "step"}
+    from sim.train import train_command
+
+    args_path = run_dir / "train_args.json"
+    command = (train_command(json.loads(args_path.read_text())) if args_path.exists() else
+               f"harvest train --arch {arch} --preset {preset} --layout {layout} --seed {arch_info['seed']} --steps {steps}")
     trained = {
-        "command": f"harvest train --arch {arch} --preset {preset} --layout {layout} --seed {arch_info['seed']} "
-                   f"--steps {steps}",
+        "command": command,
+        "shipped_step": steps,
         "seed": arch_info["seed"],
         "steps": steps,
         "wall_s": round(wall, 1),
         "checkpoint": checkpoint,
         "validation_at_checkpoint": val,
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + ", 2 CPU cores, no GPU",
-        "algorithm": "SAC (stable-baselines3 2.9.2) with IK demonstrations in the replay buffer and "
-                     "sensing/actuation randomisation (sim/env.py RobustConfig.training)",
+        "algorithm": ("SAC (stable-baselines3 2.9.2) + behaviour-cloning regularisation (SAC+BC): IK-hint "
+                      "demonstrations in the replay buffer, BC initialisation, DAgger rounds, critic warm-up, then "
+                      "SAC actor updates with the BC term; sensing/actuation randomisation (sim/env.py "
+                      "RobustConfig.training). See docs/training.md."),
     }
     data = {"training_scenes": f"seeds {TRAIN_SEEDS[0]:,}..{TRAIN_SEEDS[1] - 1:,}",
             "validation_scenes": f"seeds {VALIDATION_SEEDS[0]:,}..{VALIDATION_SEEDS[0] + 49:,} (50, during training)",

@@ -110,7 +110,10 @@ def cmd_train(args: argparse.Namespace) -> int:
                   eval_episodes=_int(args.eval_episodes, "--eval-episodes", 1), robust=not args.no_robust,
                   buffer_size=_int(args.buffer_size, "--buffer-size", 1000), demo_source=args.demo_source,
                   bc_steps=_int(args.bc_steps, "--bc-steps"), critic_warmup=_int(args.critic_warmup, "--critic-warmup"),
-                  bc_alpha=float(args.bc_alpha))
+                  bc_alpha=float(args.bc_alpha), dagger_rounds=_int(args.dagger_rounds, "--dagger-rounds"),
+                  dagger_episodes=_int(args.dagger_episodes, "--dagger-episodes", 1),
+                  actor_lr=None if args.actor_lr is None else float(args.actor_lr),
+                  ent_fixed=None if args.ent_fixed is None else float(args.ent_fixed), bc_replay=args.bc_replay)
     try:
         run = train(a)
     except ValueError as exc:
@@ -145,7 +148,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     _need_sim()
     if args.what == "segmenter":
-        raise CliError("no segmenter checkpoint exists yet (harvest train-seg is not built); nothing to export")
+        return _export_segmenter(args)
     if not args.run:
         raise CliError("export policy needs --run DIR (a training run directory)")
     run = Path(args.run)
@@ -160,6 +163,83 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     out = ship_policy(run, args.checkpoint, Path(args.out), evaluate_seeds=seeds)
     _write_json(out, None)
+    return 0
+
+
+def _export_segmenter(args: argparse.Namespace) -> int:
+    from harvest.seeds import parse_seeds
+
+    run = Path(args.run or "runs/segmenter")
+    ckpt = "best.pt" if args.checkpoint == "best.zip" else args.checkpoint
+    if not (run / ckpt).exists() or not (run / "args.json").exists():
+        raise CliError(f"{run} holds no {ckpt} of a segmenter run (harvest train-seg)")
+    from export.segmenter import ship_segmenter
+
+    try:
+        seeds = parse_seeds(args.seeds)
+        out = ship_segmenter(run, ckpt, Path(args.out), seeds)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    _write_json(out, None)
+    return 0
+
+
+def cmd_train_seg(args: argparse.Namespace) -> int:
+    _need_sim()
+    from sim.train_seg import SegArgs, train_segmenter
+
+    a = SegArgs(data=args.data, run=args.run, epochs=_int(args.epochs, "--epochs", 1), width=_int(args.width, "--width", 4),
+                seed=_int(args.seed, "--seed"), resume=args.resume, batch=_int(args.batch, "--batch", 1),
+                threads=_int(args.threads, "--threads", 1))
+    try:
+        run = train_segmenter(a)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps({"run": str(run)}))
+    return 0
+
+
+def _seg_model(path: str | None) -> Path:
+    from sim.perception_eval import DEFAULT_SEGMENTER
+
+    model = Path(path) if path else DEFAULT_SEGMENTER
+    if not model.exists():
+        raise CliError(f"segmenter {model} is missing (train one: harvest train-seg, then harvest export segmenter)")
+    return model
+
+
+def cmd_eval_seg(args: argparse.Namespace) -> int:
+    _need_sim()
+    from harvest.seeds import parse_seeds
+    from sim.perception_eval import eval_segmenter
+
+    from controller.runtime import ModelError
+
+    try:
+        seeds = parse_seeds(args.seeds)
+        res = eval_segmenter(seeds, _seg_model(args.model))
+    except (ValueError, ModelError) as exc:
+        raise CliError(str(exc)) from None
+    _write_json(res, args.json)
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    _need_sim()
+    from harvest.seeds import parse_seeds
+    from sim.compare import run_compare
+
+    from controller.runtime import ModelError
+
+    try:
+        seeds = parse_seeds(args.seeds)
+        limit = float(args.rrt_time_limit)
+        if not (math.isfinite(limit) and limit > 0):
+            raise ValueError(f"--rrt-time-limit must be a positive number of seconds, got {args.rrt_time_limit}")
+        report = run_compare(seeds, Path(args.json), limit)
+    except (ValueError, ModelError) as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(report.get("files", {}), indent=2))
     return 0
 
 
@@ -193,7 +273,48 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         _write_json(bench_inference(_int(args.n, "--n", 100)), args.json)
         return 0
+    if args.what == "perception":
+        from harvest.seeds import parse_seeds
+        from sim.perception_eval import bench_perception
+
+        from controller.runtime import ModelError
+
+        try:
+            seeds = parse_seeds(args.seeds or "1000000:200")
+            model = _seg_model(args.model) if args.mask_source == "segmenter" else Path("-")
+            res = bench_perception(seeds, model, mask_source=args.mask_source)
+        except (ValueError, ModelError) as exc:
+            raise CliError(str(exc)) from None
+        _write_json(res, args.json)
+        return 0
+    if args.what in ("hil", "soak"):
+        return _bench_hil(args)
     raise CliError(f"benchmark {args.what!r} is not built yet")
+
+
+def _bench_hil(args: argparse.Namespace) -> int:
+    from harvest.seeds import parse_seeds
+    from sim.bench_hil import bench_hil, soak
+    from sim.policies import MODELS
+
+    from controller.runtime import ModelError, OnnxPolicy
+
+    policy = Path(args.policy) if args.policy else MODELS / "policy-decoupled.onnx"
+    seg = None if args.mask_source == "truth" else _seg_model(args.model)
+    try:
+        OnnxPolicy(policy)  # refuse a bad model before starting processes
+        if args.what == "hil":
+            seeds = parse_seeds(args.seeds or "1000000:20")
+            res = bench_hil(seeds, Path(args.out), policy, seg)
+        else:
+            minutes = float(args.minutes)
+            if not (math.isfinite(minutes) and minutes > 0):
+                raise ValueError(f"--minutes must be positive, got {args.minutes}")
+            res = soak(minutes, Path(args.out), policy, seg)
+    except (ValueError, ModelError) as exc:
+        raise CliError(str(exc)) from None
+    _write_json(res, args.json or str(Path(args.out) / f"{args.what}.json"))
+    return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -205,10 +326,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
     episodes = _int(args.episodes, "--episodes", 1)
     try:
         report = run_demo(episodes=episodes, out=Path(args.out), start_seed=_int(args.start_seed, "--start-seed"),
-                          policy=args.policy)
+                          policy=args.policy, segmenter=args.segmenter)
     except ModelError as exc:
         raise CliError(str(exc)) from None
     _write_json(report, args.json or str(Path(args.out) / "report.json"))
+    return 0
+
+
+def cmd_dataset(args: argparse.Namespace) -> int:
+    _need_sim()
+    from sim.dataset import write_split
+
+    count = _int(args.count, "--count", 1)
+    start = None if args.start is None else _int(args.start, "--start")
+    try:
+        index = write_split(args.split, count, Path(args.out), start=start)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(index, indent=2))
     return 0
 
 
@@ -228,6 +363,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--camera-target", help="x,y,z the camera looks at (m)")
     s.set_defaults(func=cmd_scene)
 
+    s = sub.add_parser("dataset", help="render labelled RGB-D frames (background/tomato/branch) of one split")
+    s.add_argument("--split", choices=["train", "val", "test"], required=True)
+    s.add_argument("--count", required=True)
+    s.add_argument("--out", default="data/frames")
+    s.add_argument("--start", help="first scene seed (default: the split's first seed)")
+    s.set_defaults(func=cmd_dataset)
+
+    s = sub.add_parser("train-seg", help="train the U-Net-like segmenter on rendered frames")
+    s.add_argument("--data", default="data/frames", help="folder with train/ and val/ splits (harvest dataset)")
+    s.add_argument("--run", default="runs/segmenter")
+    s.add_argument("--epochs", default="14")
+    s.add_argument("--width", default="16", help="channels of the first encoder stage")
+    s.add_argument("--batch", default="12")
+    s.add_argument("--seed", default="0")
+    s.add_argument("--threads", default="2")
+    s.add_argument("--resume", action="store_true")
+    s.set_defaults(func=cmd_train_seg)
+
+    s = sub.add_parser("eval-seg", help="score the segmenter on frames rendered from held-out scene seeds")
+    s.add_argument("--seeds", default="1000000:500", help="START:COUNT (START >= 1,000,000)")
+    s.add_argument("--model", help="segmenter ONNX (default models/segmenter.onnx)")
+    s.add_argument("--json")
+    s.set_defaults(func=cmd_eval_seg)
+
     s = sub.add_parser("train", help="train the SAC approach policy")
     s.add_argument("--arch", choices=["decoupled", "mlp"], default="decoupled")
     s.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
@@ -246,6 +405,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--bc-steps", default="15000", help="behaviour-cloning updates of the actor before SAC (0: none)")
     s.add_argument("--critic-warmup", default="10000", help="env steps with the actor frozen while the critic learns")
     s.add_argument("--bc-alpha", default="0.05", help="weight of the |Q|-normalised SAC actor loss against the BC term")
+    s.add_argument("--actor-lr", help="actor learning rate after the critic warm-up (default: the common rate)")
+    s.add_argument("--bc-replay", action="store_true",
+                   help="SAC+BC: the BC term also on each SAC batch, labelled by the IK hint in its observations")
+    s.add_argument("--ent-fixed", help="fixed entropy coefficient (default: auto-tuned from 0.02)")
+    s.add_argument("--dagger-rounds", default="0", help="DAgger rounds after behaviour cloning (0: none)")
+    s.add_argument("--dagger-episodes", default="100", help="learner episodes per DAgger round")
     s.add_argument("--no-robust", action="store_true", help="train without sensing/actuation randomisation")
     s.set_defaults(func=cmd_train)
 
@@ -256,10 +421,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--target-noise-mm", default="0", type=float)
     s.set_defaults(func=cmd_eval)
 
+    s = sub.add_parser("compare", help="decoupled vs MLP policy vs RRT-Connect on the same scenes (JSON, Markdown, PNG)")
+    s.add_argument("--seeds", default="1000000:500", help="START:COUNT (START >= 1,000,000)")
+    s.add_argument("--json", default="out/compare/compare.json", help="also writes .md and .png beside it")
+    s.add_argument("--rrt-time-limit", default="5", help="seconds of planning per scene before RRT gives up")
+    s.set_defaults(func=cmd_compare)
+
     s = sub.add_parser("export", help="export a trained network to ONNX (with its card) into models/")
     s.add_argument("what", choices=["policy", "segmenter"])
-    s.add_argument("--run", help="training run directory (runs/<arch>-<preset>-<layout>-s<seed>)")
-    s.add_argument("--checkpoint", default="best.zip")
+    s.add_argument("--run", help="training run directory (runs/<arch>-<preset>-<layout>-s<seed>; segmenter: runs/segmenter)")
+    s.add_argument("--checkpoint", default="best.zip", help="policy: best.zip; segmenter: best.pt")
     s.add_argument("--out", default="models")
     s.add_argument("--seeds", default="1000000:500", help="held-out scenes the card's metrics come from")
     s.set_defaults(func=cmd_export)
@@ -280,6 +451,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("what", choices=["inference", "perception", "hil", "soak"])
     s.add_argument("--json")
     s.add_argument("--n", default="5000", help="calls per measurement")
+    s.add_argument("--seeds", help="START:COUNT scene seeds (perception: default 1000000:200)")
+    s.add_argument("--model", help="segmenter ONNX (perception; default models/segmenter.onnx)")
+    s.add_argument("--mask-source", choices=["segmenter", "truth"], default="segmenter",
+                   help="perception/hil/soak: masks from the segmenter, or the simulator's (isolates the geometry)")
+    s.add_argument("--policy", help="hil/soak: ONNX policy (default models/policy-decoupled.onnx)")
+    s.add_argument("--minutes", default="30", help="soak: duration")
+    s.add_argument("--out", default="out/bench", help="hil/soak: working folder (records, logs, plots)")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("demo", help="the main job: harvest simulated scenes and write a report")
@@ -288,6 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="out/demo")
     s.add_argument("--json")
     s.add_argument("--policy", default="shipped", help="shipped (models/policy-decoupled.onnx) | hint | PATH.onnx")
+    s.add_argument("--segmenter", default="shipped",
+                   help="shipped (models/segmenter.onnx) | truth (the simulator's mask) | PATH.onnx")
     s.set_defaults(func=cmd_demo)
     return p
 

@@ -10,6 +10,15 @@ TRAIN_SEEDS = (0, 900_000)  # training scenes
 VALIDATION_SEEDS = (900_000, 1_000_000)  # periodic evaluation during training
 TEST_SEED_START = 1_000_000
 HELD_OUT = (1_000_000, 500)
+SEED_MAX = 2**31  # exclusive
+
+
+def split_range(split: str) -> tuple[int, int]:
+    """Seed range [lo, hi) of a dataset split: train and val below 1,000,000, test at or above."""
+    ranges = {"train": TRAIN_SEEDS, "val": VALIDATION_SEEDS, "test": (TEST_SEED_START, SEED_MAX)}
+    if split not in ranges:
+        raise ValueError(f"unknown split {split!r}; expected one of {sorted(ranges)}")
+    return ranges[split]
 
 
 def parse_seeds(text: str, allow_training: bool = False) -> list[int]:

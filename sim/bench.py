@@ -42,8 +42,26 @@ def bench_inference(n: int = 5000) -> dict:
     else:
         out["policy_onnx_ms"] = out["policy_torch_ms"] = None
         out["policy_missing"] = "models/policy-decoupled.onnx/.pt not shipped"
-    seg = MODELS / "segmenter.onnx"
+    seg_onnx, seg_pt = MODELS / "segmenter.onnx", MODELS / "segmenter.pt"
     out["segmenter_onnx_ms"] = out["segmenter_torch_ms"] = None
-    if not seg.exists():
-        out["segmenter_missing"] = "models/segmenter.onnx not shipped yet (issue 5)"
+    if seg_onnx.exists() and seg_pt.exists():
+        from controller.segmentation import OnnxSegmenter, preprocess
+        from sim.train_seg import load_segmenter
+
+        rng = np.random.default_rng(0)
+        frame = (rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), rng.integers(300, 1500, (480, 640)).astype(np.uint16))
+        ort_seg, torch_seg = OnnxSegmenter(seg_onnx), load_segmenter(seg_pt)
+        m = max(20, n // 50)  # a frame costs ~10^4 times a policy call
+
+        def torch_logits(f):
+            with th.inference_mode():
+                return torch_seg(th.as_tensor(preprocess(*f)))
+
+        out["segmenter_onnx_ms"] = _lat(lambda f: ort_seg.logits(*f), frame, m, warm=5)
+        out["segmenter_torch_ms"] = _lat(torch_logits, frame, m, warm=5)
+        out["segmenter_onnx_mask_ms"] = _lat(lambda f: ort_seg(*f), frame, m, warm=5)
+        out["segmenter_note"] = ("logits: resize + normalise + network on one 640x480 RGB-D frame; mask: also the "
+                                 "bilinear upsampling and argmax to 640x480")
+    else:
+        out["segmenter_missing"] = "models/segmenter.onnx or segmenter.pt not shipped"
     return out

@@ -15,13 +15,19 @@ import numpy as np
 
 from sim.camera import CameraConfig, depth_to_mm16, render
 from sim.scene import Scene
+from sim.sensor_noise import camera_colour, noisy_depth
 from sim.world import HarvestWorld
 
 
 class CameraServer:
     def __init__(self, get_state: Callable[[], tuple[Scene | None, np.ndarray]], host: str = "127.0.0.1",
-                 port: int = 0, config: CameraConfig | None = None, send_mask: bool = True) -> None:
+                 port: int = 0, config: CameraConfig | None = None, send_mask: bool = True,
+                 sensor_noise: bool = True, seed: int = 0) -> None:
+        """`sensor_noise`: frames carry a real camera's depth noise, holes and colour effects
+        (sim/sensor_noise.py); the mask sent alongside stays the simulator's ground truth."""
         self.get_state = get_state
+        self.sensor_noise = sensor_noise
+        self._rng = np.random.default_rng(seed)
         self.cfg = config or CameraConfig()
         self.world = HarvestWorld()
         self.send_mask = send_mask
@@ -76,6 +82,9 @@ class CameraServer:
             self._scene = scene
         self.world.set_joints(q)
         fr = render(self.world, self.cfg)
+        if self.sensor_noise:
+            fr.depth = noisy_depth(fr.depth, self._rng)
+            fr.rgb = camera_colour(fr.rgb, self._rng)
         rgb = np.ascontiguousarray(fr.rgb).tobytes()
         depth = depth_to_mm16(fr.depth).tobytes()
         mask = fr.mask.tobytes() if self.send_mask else b""

@@ -31,12 +31,26 @@ def load_demo_policy(spec: str):
     return pol, {"policy": str(path.name), "policy_sha256": pol.card.get("sha256")}
 
 
-def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str = "shipped") -> dict:
+def load_demo_segmenter(spec: str):
+    """`shipped` (models/segmenter.onnx, checked), `truth` (the simulator's mask) or a path."""
+    if spec == "truth":
+        return None, {"mask_source": "simulator ground-truth mask"}
+    from controller.segmentation import OnnxSegmenter
+
+    path = MODELS / "segmenter.onnx" if spec == "shipped" else Path(spec)
+    seg = OnnxSegmenter(path)  # refuses a missing, corrupt or foreign model (ModelError)
+    return seg, {"mask_source": f"segmenter {path.name}", "segmenter_sha256": seg.card.get("sha256")}
+
+
+def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str = "shipped",
+             segmenter: str = "shipped") -> dict:
     from tqdm import tqdm
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out.mkdir(parents=True, exist_ok=True)
     pol, models = load_demo_policy(policy)
+    seg, seg_info = load_demo_segmenter(segmenter)
+    models.update(seg_info)
     scenes = load_or_sample(list(range(start_seed, start_seed + episodes)), progress=True)
     from controller.records import RecordStore
 
@@ -45,7 +59,7 @@ def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str 
     records, pictured = [], False
     t0 = time.perf_counter()
     try:
-        harvester = rig.connect_controller(pol, models=models)
+        harvester = rig.connect_controller(pol, models=models, segment=seg)
         for scene in tqdm(scenes, desc="harvest", unit="scene"):
             rig.load(scene)
             time.sleep(0.1)  # let the feeds report the new pose
@@ -61,7 +75,6 @@ def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str 
         store.close()
     report = summarise_hil(records, time.perf_counter() - t0)
     report.update(models)
-    report["mask_source"] = "simulator ground-truth mask (no segmenter shipped yet; see issue 5)"
     report["scenes"] = f"{start_seed}:{episodes}"
     (out / "episodes.json").write_text(json.dumps(records, indent=1, default=str))
     return report

@@ -97,7 +97,10 @@ class SimulatedRig:
                     self.emu.world.remove_part("tomato")  # the fruit now travels in the gripper
                 self.picked = True
 
-    def connect_controller(self, policy, models: dict | None = None, config: HarvestConfig | None = None) -> Harvester:
+    def connect_controller(self, policy, models: dict | None = None, config: HarvestConfig | None = None,
+                           segment=None) -> Harvester:
+        """The controller on the rig's real interfaces; `segment` (rgb → mask, e.g. the ONNX
+        segmenter) replaces the simulator's ground-truth mask."""
         left = JakaTcpDriver("127.0.0.1", self.emu.left.command_port, self.emu.left.state_port, name="left")
         right = JakaTcpDriver("127.0.0.1", self.emu.right.command_port, self.emu.right.state_port, name="right")
         arms = DualArmDriver(left, right)
@@ -106,7 +109,7 @@ class SimulatedRig:
         grippers.wait_alive(2.0)
         camera = SocketCamera("127.0.0.1", self.camera.port)
         self._controller = (arms, grippers, camera)
-        return Harvester(arms, grippers, camera, policy, Localizer, config=config, models=models)
+        return Harvester(arms, grippers, camera, policy, Localizer, config=config, models=models, segment=segment)
 
     def close(self) -> None:
         self._stop.set()

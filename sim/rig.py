@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--can-channel", default="239.74.163.2")
     p.add_argument("--scenes", default="1000000:20", help="START:COUNT scene seeds, cycled")
     p.add_argument("--scene-timeout", type=float, default=90.0)
+    p.add_argument("--advance-on-home", action="store_true",
+                   help="next scene whenever the arms come back home after leaving it (picked or not)")
     args = p.parse_args(argv)
     lc, ls = (int(x) for x in args.left.split(","))
     rc, rs = (int(x) for x in args.right.split(","))
@@ -47,11 +49,21 @@ def main(argv: list[str] | None = None) -> int:
                       "right": [rig.emu.right.command_port, rig.emu.right.state_port],
                       "camera": rig.camera.port, "can": [args.can_interface, args.can_channel]}), flush=True)
     home = DEFAULT_MODEL.home_dual()
+    left_home = False
     try:
         while not stop["flag"]:
             time.sleep(0.1)
-            at_home = np.abs(rig.emu.shared.q - home).max() < np.radians(1.0)
-            if (rig.picked and at_home) or time.monotonic() - since > args.scene_timeout:
+            dev = np.abs(rig.emu.shared.q - home).max()
+            at_home = dev < np.radians(1.0)
+            left_home = left_home or dev > np.radians(5.0)
+            done = (rig.picked and at_home) or (args.advance_on_home and left_home and at_home)
+            timed_out = time.monotonic() - since > args.scene_timeout
+            if done or timed_out:
+                # one line per finished scene: what really happened (the bench scores from this)
+                print(json.dumps({"scene": scenes[k % count].seed, "picked": bool(rig.picked),
+                                  "timed_out": bool(timed_out and not done),
+                                  "s": round(time.monotonic() - since, 2)}), flush=True)
+                left_home = False
                 k += 1
                 with rig.emu.shared.lock:
                     rig.emu.world.load_scene(scenes[k % count])

@@ -70,14 +70,39 @@ class SceneSampler:
                 return scene
         raise RuntimeError(f"no feasible scene for seed {seed} in {MAX_ATTEMPTS} attempts")
 
+    def candidate(self, seed: int) -> Scene:
+        """The first candidate scene of `seed`, without the reachability checks (rendered datasets do
+        not need a feasible approach; it equals `sample(seed)` whenever that accepted it first)."""
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        return self._candidate(int(seed), np.random.default_rng(int(seed)))
+
     def plan(self, scene: Scene) -> np.ndarray | None:
         """The IK demonstration (steps+1, 12) from home to both targets, or None if infeasible."""
+        lines = self.approach_lines(scene)
+        if lines is None:
+            return None
+        q_pre, approach_cfgs = lines
+        path = self._interpolate(self.model.home_dual(), q_pre)
+        for q in approach_cfgs[1:]:
+            path = np.vstack([path, self._interpolate(path[-1], q)[1:]])
+        if len(path) - 1 > self.cfg.max_demo_steps:
+            return None
+        for q in path:
+            if self.world.in_collision(q):
+                return None
+        return path
+
+    def approach_lines(self, scene: Scene) -> tuple[np.ndarray, list[np.ndarray]] | None:
+        """The pre-grasp configuration (12,) `pregrasp` m back along both approach vectors, and the
+        configurations (1 cm apart) that move both TCPs along their straight approach lines to the
+        IK goals meeting the orientation constraints; None if IK fails. Loads `scene`."""
         w, kin, cfg = self.world, self.kin, self.cfg
         w.load_scene(scene)
         home = self.model.home_dual()
         targets = scene.targets()
         approach = {scene.tomato_arm: np.array(scene.tomato_approach), scene.branch_arm: np.array(scene.branch_approach)}
-        goal, pre, lines = {}, {}, {}
+        pre, lines = {}, {}
         for k, arm in enumerate(("left", "right")):
             a = approach[arm]
             q_home = home[6 * k: 6 * k + 6]
@@ -100,13 +125,12 @@ class SceneSampler:
                         break
                     line.append(r.q)
                 if ok:
-                    goal[arm], pre[arm], lines[arm] = q_goal, line[-1], line[::-1]
+                    pre[arm], lines[arm] = line[-1], line[::-1]
                     found = True
                     break
             if not found:
                 return None
         q_pre = np.concatenate([pre["left"], pre["right"]])
-        path = self._interpolate(home, q_pre)
         # straight approach: both arms move along their lines together
         n = max(len(lines["left"]), len(lines["right"]))
         approach_cfgs = []
@@ -114,14 +138,7 @@ class SceneSampler:
             ql = lines["left"][min(i, len(lines["left"]) - 1)]
             qr = lines["right"][min(i, len(lines["right"]) - 1)]
             approach_cfgs.append(np.concatenate([ql, qr]))
-        for q in approach_cfgs[1:]:
-            path = np.vstack([path, self._interpolate(path[-1], q)[1:]])
-        if len(path) - 1 > cfg.max_demo_steps:
-            return None
-        for q in path:
-            if w.in_collision(q):
-                return None
-        return path
+        return q_pre, approach_cfgs
 
     # ------------------------------------------------------------------ internals
     def _rng_seeds(self, q_home: np.ndarray, arm: str) -> np.ndarray:

@@ -13,7 +13,7 @@ import csv
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +53,11 @@ class TrainArgs:
     critic_warmup: int = 10_000  # env steps during which only the critic learns (actor lr 0)
     ent_init: float = 0.02  # initial entropy coefficient (auto-tuned afterwards)
     bc_alpha: float = 0.05  # weight of the |Q|-normalised SAC actor loss against the BC error
+    actor_lr: float | None = None  # actor learning rate once the critic warm-up ends (None: learning_rate)
+    bc_replay: bool = False  # BC term also on the SAC batch itself, labelled by the hint in each observation
+    ent_fixed: float | None = None  # a fixed entropy coefficient instead of auto-tuning
+    dagger_rounds: int = 0  # DAgger rounds after behaviour cloning (learner rollouts labelled by the hint)
+    dagger_episodes: int = 100  # learner episodes per DAgger round
 
     @property
     def run_name(self) -> str:
@@ -81,14 +86,19 @@ class WarmupSAC(SAC):
 
     critic_warmup: int = 0
     bc_alpha: float = 2.5
+    actor_lr: float | None = None
     demo_obs: th.Tensor | None = None
     demo_act: th.Tensor | None = None
+    hint_idx: list[int] | None = None  # set: BC also on the replay batch, labelled by the observation's IK hint
 
     def _update_learning_rate(self, optimizers) -> None:
         super()._update_learning_rate(optimizers)
-        if self.num_timesteps < self.critic_warmup:
-            for g in self.actor.optimizer.param_groups:
+        frozen = self.num_timesteps < self.critic_warmup
+        for g in self.actor.optimizer.param_groups:
+            if frozen:
                 g["lr"] = 0.0
+            elif self.actor_lr is not None:
+                g["lr"] = self.actor_lr
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         from stable_baselines3.common.utils import polyak_update
@@ -108,10 +118,11 @@ class WarmupSAC(SAC):
             log_prob = log_prob.reshape(-1, 1)
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
                 ent_coef = th.exp(self.log_ent_coef.detach())
-                ent_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
-                self.ent_coef_optimizer.zero_grad()
-                ent_loss.backward()
-                self.ent_coef_optimizer.step()
+                if not actor_frozen:  # a frozen actor cannot meet the entropy target; do not chase it
+                    ent_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+                    self.ent_coef_optimizer.zero_grad()
+                    ent_loss.backward()
+                    self.ent_coef_optimizer.step()
             else:
                 ent_coef = self.ent_coef_tensor
             with th.no_grad():
@@ -130,6 +141,10 @@ class WarmupSAC(SAC):
                 idx = th.randint(0, len(self.demo_obs), (batch_size,))
                 mean, _ = self.actor.net(self.demo_obs[idx])
                 bc = th.mean((th.tanh(mean) - self.demo_act[idx]) ** 2)
+                if self.hint_idx is not None:  # the expert's label is known in every state the actor visits
+                    label = data.observations[:, self.hint_idx].clamp(-1.0, 1.0)
+                    mean_b, _ = self.actor.net(data.observations)
+                    bc = 0.5 * bc + 0.5 * th.mean((th.tanh(mean_b) - label) ** 2)
                 actor_loss = lam * (ent_coef * log_prob - q_pi).mean() + bc
                 self.actor.optimizer.zero_grad()
                 actor_loss.backward()
@@ -155,9 +170,7 @@ def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]
     demonstrations cover what the policy will see.
     """
     rng = np.random.default_rng(args.seed + 12345)
-    buf = model.replay_buffer
     pending: list[tuple] = []
-    added = 0
     envs = [DualArmHarvestEnv(EnvConfig(layout=args.layout)),
             DualArmHarvestEnv(EnvConfig(layout=args.layout, robust=RobustConfig.training()))]
     hint_idx = envs[0].obs_builder.layout.hint_indices
@@ -178,7 +191,47 @@ def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]
                 break
     for env in envs:
         env.close()
-    n = model.n_envs
+    return _add_transitions(model, pending), pending
+
+
+def dagger(model: SAC, args: TrainArgs, demos: list, log=print) -> list:
+    """DAgger (Ross et al. 2011): run the cloned actor, label every state it visits with the expert's
+    action (the IK hint, already in the observation), add those pairs to the demonstrations, clone
+    again; repeat `dagger_rounds` times. The learner's own transitions go into the replay buffer too,
+    so the critic sees the states the actor reaches. Returns the grown demonstration list."""
+    rng = np.random.default_rng(args.seed + 54321)
+    envs = [DualArmHarvestEnv(EnvConfig(layout=args.layout)),
+            DualArmHarvestEnv(EnvConfig(layout=args.layout, robust=RobustConfig.training()))]
+    hint_idx = envs[0].obs_builder.layout.hint_indices
+    actor = model.policy.actor
+    for rnd in range(args.dagger_rounds):
+        pending, successes = [], 0
+        for ep in range(args.dagger_episodes):
+            env = envs[ep % 2]
+            seed = int(rng.integers(0, VALIDATION_SEEDS[0]))
+            obs, _ = env.reset(seed=seed, options={"scene_seed": seed})
+            for _ in range(env.task.max_steps):
+                with th.no_grad():
+                    a = actor.deterministic(th.as_tensor(obs[None], dtype=th.float32))[0].numpy()
+                nobs, r, term, trunc, info = env.step(a)
+                pending.append((obs, nobs, a, r, term))
+                demos.append((obs, nobs, np.asarray(obs)[hint_idx].astype(np.float32), r, term))
+                obs = nobs
+                if term or trunc:
+                    successes += int(bool(info.get("is_success")))
+                    break
+        _add_transitions(model, pending)
+        loss = behaviour_clone(model, demos, max(1, args.bc_steps // 2), args.seed + rnd + 1)
+        log(f"[dagger] round {rnd + 1}/{args.dagger_rounds}: learner success {successes}/{args.dagger_episodes}, "
+            f"{len(demos)} labelled states, BC loss {loss:.4f}")
+    for env in envs:
+        env.close()
+    return demos
+
+
+def _add_transitions(model: SAC, pending: list) -> int:
+    """Append (obs, next_obs, action, reward, terminal) tuples to the replay buffer, n_envs at a time."""
+    buf, n, added = model.replay_buffer, model.n_envs, 0
     for i in range(0, len(pending) - n + 1, n):
         chunk = pending[i: i + n]
         buf.add(
@@ -187,7 +240,7 @@ def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]
             [{} for _ in chunk],
         )
         added += n
-    return added, pending
+    return added
 
 
 def behaviour_clone(model: SAC, demos: list, steps: int, seed: int, log_std: float = -1.6) -> float:
@@ -275,6 +328,9 @@ class TrainMonitor(BaseCallback):
                 self.logger.record(f"eval/{k}", v)
         self.bar.write(f"[eval] step {n}: success {row['success_rate']:.2f} collision {row['collision_rate']:.2f} "
                        f"err {row['err_tomato_mm']:.0f}/{row['err_branch_mm']:.0f} mm")
+        snap = self.run_dir / "snapshots"
+        snap.mkdir(exist_ok=True)
+        self.model.save(snap / f"model-{n}.zip")
         if res["success_rate"] > self.state["best"]:
             self.state["best"] = res["success_rate"]
             self.state["best_step"] = n
@@ -344,6 +400,9 @@ def train(args: TrainArgs) -> Path:
         model = WarmupSAC.load(ckpt, env=venv, device="cpu")
         model.critic_warmup = args.critic_warmup
         model.bc_alpha = args.bc_alpha
+        model.actor_lr = args.actor_lr
+        if args.bc_replay:
+            model.hint_idx = venv.envs[0].obs_builder.layout.hint_indices
         saved = json.loads((run_dir / "arch.json").read_text())
         if saved["arch"] != args.arch or saved["layout"] != args.layout or saved["preset"] != args.preset:
             raise ValueError(f"checkpoint in {run_dir} is {saved}, not {args.arch}/{args.preset}/{args.layout}")
@@ -362,23 +421,28 @@ def train(args: TrainArgs) -> Path:
             policy_kwargs=dict(arch=args.arch, layout=args.layout, preset=args.preset, net_arch=[]),
             learning_rate=args.learning_rate, buffer_size=args.buffer_size, batch_size=args.batch_size,
             learning_starts=0 if args.bc_steps else 2_000, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=args.gradient_steps,
-            ent_coef=f"auto_{args.ent_init}", target_entropy=-12.0, seed=args.seed, device="cpu", verbose=0,
+            ent_coef=args.ent_fixed if args.ent_fixed is not None else f"auto_{args.ent_init}", target_entropy=-12.0, seed=args.seed, device="cpu", verbose=0,
         )
         model.critic_warmup = args.critic_warmup
         model.bc_alpha = args.bc_alpha
+        model.actor_lr = args.actor_lr
+        if args.bc_replay:
+            model.hint_idx = venv.envs[0].obs_builder.layout.hint_indices
         (run_dir / "arch.json").write_text(json.dumps(
             {"arch": args.arch, "preset": args.preset, "layout": args.layout, "seed": args.seed}, indent=2))
+        (run_dir / "train_args.json").write_text(json.dumps(asdict(args), indent=2))
         if args.demos:
             n, demos = fill_demos(model, args, args.demos)
             print(f"[demos] {n} {args.demo_source} demonstration transitions in the replay buffer", flush=True)
-            np.savez_compressed(run_dir / "demos.npz", obs=np.stack([d[0] for d in demos]),
-                                act=np.stack([d[2] for d in demos]))
-            if args.bc_steps:
-                model.set_demos(demos)
             if args.bc_steps:
                 loss = behaviour_clone(model, demos, args.bc_steps, args.seed)
                 print(f"[bc] actor initialised by behaviour cloning: {args.bc_steps} updates, loss {loss:.4f}",
                       flush=True)
+                if args.dagger_rounds:
+                    demos = dagger(model, args, demos, log=lambda m: print(m, flush=True))
+                model.set_demos(demos)
+            np.savez_compressed(run_dir / "demos.npz", obs=np.stack([d[0] for d in demos]),
+                                act=np.stack([d[2] for d in demos]))
         reset = True
     model.set_logger(configure(str(run_dir), ["csv", "tensorboard"]))
     monitor = TrainMonitor(args, run_dir, args.steps)
@@ -389,6 +453,28 @@ def train(args: TrainArgs) -> Path:
     plot_curves(run_dir)
     venv.close()
     return run_dir
+
+
+def train_command(a: dict) -> str:
+    """The `harvest train` command line that reproduces a run from its train_args.json."""
+    d = TrainArgs()
+    flags = {"arch": "--arch", "preset": "--preset", "layout": "--layout", "seed": "--seed", "steps": "--steps",
+             "n_envs": "--n-envs", "demos": "--demos", "eval_every": "--eval-every", "eval_episodes": "--eval-episodes",
+             "demo_source": "--demo-source", "bc_steps": "--bc-steps", "critic_warmup": "--critic-warmup",
+             "bc_alpha": "--bc-alpha", "dagger_rounds": "--dagger-rounds", "dagger_episodes": "--dagger-episodes",
+             "actor_lr": "--actor-lr", "ent_fixed": "--ent-fixed"}
+    parts = ["harvest train", f"--arch {a['arch']}", f"--preset {a['preset']}", f"--layout {a['layout']}",
+             f"--seed {a['seed']}", f"--steps {a['steps']}"]
+    for k, flag in flags.items():
+        if k in ("arch", "preset", "layout", "seed", "steps") or k not in a:
+            continue
+        if a[k] != getattr(d, k) and a[k] is not None:
+            parts.append(f"{flag} {a[k]}")
+    if a.get("bc_replay"):
+        parts.append("--bc-replay")
+    if not a.get("robust", True):
+        parts.append("--no-robust")
+    return " ".join(parts)
 
 
 def load_actor(path: str | Path):

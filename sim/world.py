@@ -178,6 +178,35 @@ class HarvestWorld:
         self._scene_bodies = []
         self.scene = None
 
+    def add_decor(self, name: str, shape: str, size: tuple, position, quat=(0, 0, 0, 1),
+                  rgba=(1, 1, 1, 1)) -> None:
+        """A visual-only scene body (no collision shape; background class in the mask): occluding
+        leaves, backdrops and other clutter for rendered datasets. Removed with the scene."""
+        p = self._p
+        if shape == "box":
+            vis = p.createVisualShape(pybullet.GEOM_BOX, halfExtents=size, rgbaColor=rgba)
+        elif shape == "cylinder":
+            vis = p.createVisualShape(pybullet.GEOM_CYLINDER, radius=size[0], length=size[1], rgbaColor=rgba)
+        elif shape == "sphere":
+            vis = p.createVisualShape(pybullet.GEOM_SPHERE, radius=size[0], rgbaColor=rgba)
+        else:
+            raise ValueError(f"unknown decor shape {shape!r}")
+        name = f"decor.{name}"
+        self._add(name, p.createMultiBody(0, -1, vis, basePosition=position, baseOrientation=quat), "decor")
+        self._scene_bodies.append(name)
+
+    def load_texture(self, path: str) -> int:
+        """Load an image file as a texture; returns its id for `set_texture`."""
+        return self._p.loadTexture(str(path))
+
+    def set_texture(self, name: str, texture: int, rgba=(1, 1, 1, 1)) -> None:
+        """Texture a body's base (the texture is multiplied by `rgba`)."""
+        self._p.changeVisualShape(self._bodies[name], -1, textureUniqueId=texture, rgbaColor=rgba)
+
+    def part_names(self, kind: str | None = None) -> list[str]:
+        """Names of the bodies in the world, optionally only those of one kind."""
+        return [n for n, k in self._kinds.items() if kind is None or k == kind]
+
     def set_rgba(self, name: str, rgba) -> None:
         """Recolour a body (all its links) by name; used for domain randomisation."""
         body = self._bodies[name]
@@ -262,13 +291,20 @@ class HarvestWorld:
 
     # ------------------------------------------------------------------ camera
     def render(self, view: list[float], proj: list[float], width: int, height: int,
-               light_direction=(0.5, 0.3, 1.0), shadow: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Render RGB (h, w, 3) uint8, the raw depth buffer (h, w) and the class mask (h, w) uint8."""
+               light_direction=(0.5, 0.3, 1.0), shadow: bool = True, light_color=None,
+               ambient: float | None = None, diffuse: float | None = None,
+               specular: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Render RGB (h, w, 3) uint8, the raw depth buffer (h, w) and the class mask (h, w) uint8.
+
+        `light_color` (RGB 0-1) and the ambient/diffuse/specular coefficients default to PyBullet's."""
         p = self._p
+        light = {k: v for k, v in (("lightColor", None if light_color is None else list(light_color)),
+                                   ("lightAmbientCoeff", ambient), ("lightDiffuseCoeff", diffuse),
+                                   ("lightSpecularCoeff", specular)) if v is not None}
         _, _, rgba, depth, seg = p.getCameraImage(
             width, height, viewMatrix=view, projectionMatrix=proj,
             renderer=pybullet.ER_TINY_RENDERER, lightDirection=list(light_direction),
-            shadow=int(shadow),
+            shadow=int(shadow), **light,
         )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]
         depth = np.asarray(depth, dtype=np.float64).reshape(height, width)

@@ -49,3 +49,16 @@ def test_scene_command_writes_a_frame(tmp_path):
 def test_camera_that_sees_nothing(tmp_path):
     r = run("scene", "--seed", "7", "--out", str(tmp_path), "--camera-target=0.6,0,4")
     assert r.returncode == 2 and "sees neither" in r.stderr
+
+
+def test_demo_writes_its_report_and_picture(tmp_path):
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "harvest.cli", "demo", "--episodes", "1", "--policy", "hint",
+                        "--out", str(out)], capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    for k in ("episodes", "success_rate", "failures_by_cause", "loop"):
+        assert k in rep, k
+    assert rep["episodes"] == 1 and {"p50", "p99", "max"} <= set(rep["loop"]["wake_lateness_ms"])
+    assert "missed_cycles" in rep["loop"] and rep["mask_source"].startswith("segmenter")
+    assert (out / "harvest.png").stat().st_size > 10_000 and (out / "records.sqlite").exists()

@@ -168,3 +168,12 @@ def test_unit_verifies_and_is_hardened(tmp_path):
                        capture_output=True, text=True, timeout=60)
     level = float(r.stdout.split("Overall exposure level for harvester.service:")[1].split()[0])
     assert level <= 4.5
+
+
+def test_the_shipped_example_config_is_the_schema_and_valid():
+    from controller.config import example_toml, load_config
+
+    text = (ROOT / "systemd" / "harvester.toml").read_text()
+    assert text.strip() == example_toml().strip(), "regenerate systemd/harvester.toml from controller.config"
+    assert "[models]" in text and "[safety]" in text
+    load_config(ROOT / "systemd" / "harvester.toml", base=ROOT)

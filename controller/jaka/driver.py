@@ -236,8 +236,19 @@ class JakaTcpDriver(ArmDriver):
         self._ok("enable_robot")
         self._wait_feed(lambda s: s.enabled, self.power_timeout, "enable")
 
-    def clear_error(self) -> None:
+    def clear_error(self, timeout: float = 1.0) -> None:
+        """clear_error, then wait (≤ `timeout` s) for a state frame sent after it that shows the
+        error gone, so a following servo handshake does not act on the pre-clear state."""
+        t_sent = time.monotonic()
         self._ok("clear_error")
+        deadline = t_sent + timeout
+        while time.monotonic() < deadline:
+            with self._state_lock:
+                s = self._state
+                if s.stamp > t_sent and not s.protective_stop and s.error_code in ("0x0", "0", ""):
+                    return
+            time.sleep(0.005)
+        raise DriverError(f"{self.name}: the error is still reported {timeout:.1f} s after clear_error")
 
     def in_servomove(self) -> bool:
         reply = self._ok("is_in_servomove")

@@ -1,0 +1,259 @@
+"""Hardware-in-the-loop benchmarks through the service as systemd runs it (`harvest bench hil|soak`).
+
+`ServiceRig` starts `python -m sim.rig` (two JAKA emulators over TCP, gripper firmware on a
+python-can udp_multicast bus, the camera server) and `python -m controller --config FILE` against
+it, exactly as on the robot PC. The rig prints one line per finished scene (what really happened);
+the service writes its attempts to SQLite. Nothing here reaches into either process.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _free_ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+class ServiceRig:
+    """The rig and the service as two processes; `scenes()` yields the rig's per-scene lines."""
+
+    def __init__(self, workdir: Path, seeds: tuple[int, int], policy: Path, segmenter: Path | None,
+                 scene_timeout: float = 60.0, idle_s: float = 0.5) -> None:
+        self.workdir = Path(workdir)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        p = _free_ports(5)
+        group = f"239.74.{p[0] % 250}.{p[1] % 250}"
+        self.rig = subprocess.Popen(
+            [sys.executable, "-m", "sim.rig", "--left", f"{p[0]},{p[1]}", "--right", f"{p[2]},{p[3]}",
+             "--camera-port", str(p[4]), "--can-channel", group, "--scenes", f"{seeds[0]}:{seeds[1]}",
+             "--scene-timeout", str(scene_timeout), "--advance-on-home"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        ready = self.rig.stdout.readline()
+        if not ready.startswith("{"):
+            self.close()
+            raise RuntimeError("the rig did not start")
+        self.db = self.workdir / "records.sqlite"
+        seg = f'segmenter = "{segmenter}"\n' if segmenter else ""
+        cfg = f"""[arms.left]
+host = "127.0.0.1"
+command_port = {p[0]}
+state_port = {p[1]}
+[arms.right]
+host = "127.0.0.1"
+command_port = {p[2]}
+state_port = {p[3]}
+[camera]
+port = {p[4]}
+[can]
+interface = "udp_multicast"
+channel = "{group}"
+[models]
+policy = "{policy}"
+{seg}[rates]
+realtime = false
+[safety]
+# the emulators run in Python on the same 2 cores: the HIL limits of controller.harvester.HarvestConfig
+max_state_age_s = 0.2
+max_tracking_error_rad = 0.25
+[records]
+path = "{self.db}"
+[service]
+idle_s = {idle_s}
+"""
+        self.config = self.workdir / "harvester.toml"
+        self.config.write_text(cfg)
+        self.log = (self.workdir / "service.log").open("w")
+        self.service = subprocess.Popen([sys.executable, "-m", "controller", "--config", str(self.config)], cwd=ROOT,
+                                        stdout=self.log, stderr=subprocess.STDOUT)
+        self._lines: list[dict] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.rig.stdout:
+            try:
+                self._lines.append(json.loads(line))
+            except ValueError:
+                continue
+
+    def finished(self) -> list[dict]:
+        return list(self._lines)
+
+    def close(self) -> None:
+        for proc in (getattr(self, "service", None), self.rig):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        if hasattr(self, "log"):
+            self.log.close()
+
+
+def _load(cores: int) -> list[subprocess.Popen]:
+    """CPU hogs beside the stack (one busy process per requested core)."""
+    code = "import time\nwhile True:\n    sum(i * i for i in range(10000))\n"
+    return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(cores)]
+
+
+def _loop_stats(db: Path) -> dict:
+    from controller.records import RecordStore
+
+    store = RecordStore(db)
+    rows = store.attempts()
+    store.close()
+    lat = [r.get("loop", {}).get("wake_lateness_ms", {}) for r in rows]
+    cyc = sum(r.get("loop", {}).get("cycles", 0) for r in rows)
+    missed = sum(r.get("loop", {}).get("missed_cycles", 0) for r in rows)
+    vals = lambda k: [w[k] for w in lat if w.get(k) is not None]  # noqa: E731
+    causes: dict[str, int] = {}
+    for r in rows:
+        if r["outcome"] != "success":
+            c = f"{r.get('failure_state')}: {r.get('failure_cause')}"
+            causes[c] = causes.get(c, 0) + 1
+    return {"attempts": len(rows), "attempt_failures_by_cause": causes,
+            "loop": {"cycles": cyc, "missed_cycles": missed, "missed_fraction": missed / cyc if cyc else None,
+                     "wake_lateness_ms": {"p50": float(np.median(vals("p50"))) if vals("p50") else None,
+                                          "p99": float(np.median(vals("p99"))) if vals("p99") else None,
+                                          "max": float(max(vals("max"))) if vals("max") else None}}}
+
+
+def run_hil_condition(workdir: Path, seeds: list[int], policy: Path, segmenter: Path | None, load: int,
+                      progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    hogs = _load(load)
+    t0 = time.monotonic()
+    sr = ServiceRig(workdir, (seeds[0], len(seeds)), policy, segmenter)
+    bar = tqdm(total=len(seeds), desc=f"hil (load {load})", disable=not progress)
+    try:
+        while len(sr.finished()) < len(seeds):
+            if sr.service.poll() is not None:
+                raise RuntimeError(f"the service exited with {sr.service.returncode}; see {workdir / 'service.log'}")
+            bar.update(len(sr.finished()) - bar.n)
+            time.sleep(0.5)
+        bar.update(len(sr.finished()) - bar.n)
+    finally:
+        bar.close()
+        sr.close()
+        for h in hogs:
+            h.kill()
+    scenes = sr.finished()[: len(seeds)]
+    out = {"episodes": len(scenes), "cpu_load_processes": load,
+           "success_rate": sum(s["picked"] for s in scenes) / len(scenes),
+           "scenes_timed_out": sum(s["timed_out"] for s in scenes),
+           "scene_s": {"median": float(np.median([s["s"] for s in scenes]))}, "wall_s": time.monotonic() - t0}
+    out.update(_loop_stats(sr.db))
+    return out
+
+
+def bench_hil(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | None, loads=(0, 1)) -> dict:
+    """HIL success and loop timing with and without CPU load, and `harvest eval` on the same scenes."""
+    from controller.runtime import OnnxPolicy
+    from sim.evaluate import evaluate
+
+    report: dict = {"seeds": f"{seeds[0]}:{len(seeds)}", "policy": str(policy),
+                    "segmenter": str(segmenter) if segmenter else "simulator mask", "conditions": {}}
+    ev = evaluate(OnnxPolicy(policy), seeds, progress=True)
+    report["eval_success_rate"] = ev["success_rate"]
+    for load in loads:
+        res = run_hil_condition(out_dir / f"load{load}", seeds, policy, segmenter, load)
+        res["difference_from_eval_points"] = 100 * (res["success_rate"] - ev["success_rate"])
+        report["conditions"][f"load{load}"] = res
+    return report
+
+
+def soak(minutes: float, out_dir: Path, policy: Path, segmenter: Path | None, seeds=(1_000_000, 50),
+         sample_s: float = 10.0) -> dict:
+    """Run the HIL stack for `minutes`: service memory, loop timing per attempt, drift; JSON + PNG."""
+    from tqdm import tqdm
+
+    sr = ServiceRig(out_dir, seeds, policy, segmenter)
+    samples = []
+    t0 = time.monotonic()
+    total = minutes * 60.0
+    try:
+        with tqdm(total=int(total), desc="soak", unit="s") as bar:
+            while time.monotonic() - t0 < total:
+                if sr.service.poll() is not None:
+                    raise RuntimeError(f"the service exited with {sr.service.returncode}")
+                samples.append({"t_s": time.monotonic() - t0, "rss_mb": _rss_mb(sr.service.pid),
+                                "scenes": len(sr.finished())})
+                time.sleep(sample_s)
+                bar.update(int(time.monotonic() - t0) - bar.n)
+    finally:
+        sr.close()
+    from controller.records import RecordStore
+
+    store = RecordStore(sr.db)
+    rows = store.attempts()
+    store.close()
+    stats = _loop_stats(sr.db)
+    rss = np.array([s["rss_mb"] for s in samples if s["rss_mb"] is not None])
+    half = len(rss) // 2
+    per_attempt_p99 = [r.get("loop", {}).get("wake_lateness_ms", {}).get("p99") for r in rows]
+    per_attempt_p99 = [v for v in per_attempt_p99 if v is not None]
+    k = max(1, len(per_attempt_p99) // 2)
+    scenes = sr.finished()
+    report = {
+        "minutes": minutes, "scenes": len(scenes), "success_rate": (sum(s["picked"] for s in scenes) / len(scenes))
+        if scenes else None, **stats,
+        "rss_mb": {"first": float(rss[0]) if rss.size else None, "last": float(rss[-1]) if rss.size else None,
+                   "max": float(rss.max()) if rss.size else None,
+                   "growth_second_half_mb": float(rss[-1] - rss[half]) if rss.size > 2 else None},
+        "lateness_p99_first_half_ms": float(np.median(per_attempt_p99[:k])) if per_attempt_p99 else None,
+        "lateness_p99_second_half_ms": float(np.median(per_attempt_p99[k:])) if len(per_attempt_p99) > 1 else None,
+    }
+    (out_dir / "soak-samples.json").write_text(json.dumps(samples))
+    _plot_soak(samples, per_attempt_p99, out_dir / "soak.png")
+    return report
+
+
+def _plot_soak(samples: list[dict], p99: list[float], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax[0].plot([s["t_s"] / 60 for s in samples], [s["rss_mb"] for s in samples])
+    ax[0].set_xlabel("minutes")
+    ax[0].set_ylabel("service RSS (MB)")
+    ax[1].plot(p99, ".")
+    ax[1].set_xlabel("attempt")
+    ax[1].set_ylabel("wake lateness p99 (ms)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+

@@ -1,0 +1,169 @@
+"""`harvest compare`: the shipped DRL policies against RRT-Connect on the same scenes, in one run.
+
+Every method runs in the same environment (the ideal simulator, the policies' 300-step horizon,
+the same collision pairs and success definition), so the figures are comparable. Compute is the
+summed inference time over an episode for the policies, and the planning time for RRT.
+Writes JSON (`{"methods": {...}}`), a Markdown table and a picture of one scene's paths.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sim.env import DualArmHarvestEnv, EnvConfig
+from sim.evaluate import run_episode, summarise
+from sim.rrt import RRTConnectPlanner
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
+METHODS = ("decoupled", "mlp", "rrt", "rrt-constrained")
+
+
+class PathReplay:
+    """A 'policy' that replays a joint path (n, 12) as role-ordered actions, then holds still."""
+
+    def __init__(self, env: DualArmHarvestEnv, path: np.ndarray | None) -> None:
+        self.actions = [] if path is None else [
+            env.obs_builder.to_role_order(d, env.tomato_arm) for d in np.diff(path, axis=0) / env.task.dq_max]
+        self.k = 0
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        a = self.actions[self.k] if self.k < len(self.actions) else np.zeros(12)
+        self.k += 1
+        return np.clip(a, -1.0, 1.0)
+
+
+def _method_summary(records: list[dict], compute_ms: list[float], wall: float, extra: dict | None = None) -> dict:
+    out = summarise(records, wall)
+    out["theta_max_deg"] = max((max(r["theta_deg"]) for r in records if r["theta_deg"]), default=None)
+    out["d_max_mm"] = max((max(r["d_mm"]) for r in records if r["d_mm"]), default=None)
+    c = np.asarray(compute_ms, float)
+    out["compute_ms_per_scene"] = {"median": float(np.median(c)), "p95": float(np.percentile(c, 95)),
+                                   "max": float(c.max()), "mean": float(c.mean())}
+    out.update(extra or {})
+    return out
+
+
+def compare(seeds: list[int], rrt_time_limit: float = 5.0, methods=METHODS, progress: bool = True,
+            picture_seed: int | None = None) -> tuple[dict, dict]:
+    """Run each method on every seed; returns (report, traces of the pictured seed)."""
+    from tqdm import tqdm
+
+    from controller.runtime import OnnxPolicy
+    from sim.scenebank import load_or_sample
+
+    scenes = load_or_sample(seeds, progress=progress)
+    env = DualArmHarvestEnv(EnvConfig(layout="relative"), scenes=scenes)
+    picture_seed = seeds[0] if picture_seed is None else picture_seed
+    report: dict = {"seeds": f"{seeds[0]}:{len(seeds)}", "episodes": len(seeds), "methods": {},
+                    "environment": "ideal simulator, 300-step horizon, Δmax 1°/step at 30 Hz, same success rule"}
+    traces: dict = {}
+    for method in methods:
+        records, compute, statuses = [], [], {}
+        t0 = time.perf_counter()
+        if method in ("decoupled", "mlp"):
+            policy = OnnxPolicy(MODELS / f"policy-{method}.onnx")
+        else:
+            planner = RRTConnectPlanner(env.sampler, env.task, time_limit=rrt_time_limit,
+                                        constrained=(method == "rrt-constrained"))
+        for seed in tqdm(seeds, desc=f"compare {method}", disable=not progress, mininterval=5):
+            if method in ("decoupled", "mlp"):
+                rec = run_episode(env, policy, seed)
+                compute.append(1000 * rec["inference_s"])
+            else:
+                env.reset(seed=seed, options={"scene_seed": seed})
+                plan = planner.plan(env.scene)
+                statuses[plan.status] = statuses.get(plan.status, 0) + 1
+                compute.append(1000 * plan.planning_s)
+                rec = run_episode(env, PathReplay(env, plan.path), seed)
+                rec["plan_status"] = plan.status
+                if plan.path is None:
+                    rec["success"] = False
+            records.append(rec)
+            if seed == picture_seed:
+                traces[method] = {"tomato": np.array([m["tcp_tomato"] for m in env.trace]),
+                                  "branch": np.array([m["tcp_branch"] for m in env.trace]),
+                                  "violation": np.array([(m["zone_tomato"] and not m["ok_tomato"]) or
+                                                         (m["zone_branch"] and not m["ok_branch"]) for m in env.trace]),
+                                  "success": rec["success"]}
+        extra = {"plan_status": statuses, "rrt_time_limit_s": rrt_time_limit} if statuses else {}
+        report["methods"][method] = _method_summary(records, compute, time.perf_counter() - t0, extra)
+    env.close()
+    report["picture_seed"] = picture_seed
+    return report, traces
+
+
+def markdown_table(report: dict) -> str:
+    rows = ["| method | success | collision | orientation ok (last 10 cm) | θ max (°) | final error tomato / branch, median (mm) "
+            "| steps, median | joint path, median (rad) | compute per scene, median / p95 (ms) |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for name, m in report["methods"].items():
+        fe = m["final_error_mm"]
+        ok = "—" if m["orientation_ok_fraction"] is None else f"{100 * m['orientation_ok_fraction']:.1f} %"
+        th = "—" if m["theta_max_deg"] is None else f"{m['theta_max_deg']:.1f}"
+        c = m["compute_ms_per_scene"]
+        rows.append(
+            f"| {name} | {100 * m['success_rate']:.1f} % | {100 * m['collision_rate']:.1f} % | {ok} | {th} | "
+            f"{fe['tomato_arm']['median']:.1f} / {fe['branch_arm']['median']:.1f} | {m['steps']['median']:.0f} | "
+            f"{m['joint_path_rad']['median']:.2f} | {c['median']:.1f} / {c['p95']:.1f} |")
+    return "\n".join(rows) + "\n"
+
+
+def picture(report: dict, traces: dict, scene, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    colours = {"decoupled": "tab:blue", "mlp": "tab:orange", "rrt": "tab:purple", "rrt-constrained": "tab:gray"}
+    for method, tr in traces.items():
+        for role, ls in (("tomato", "-"), ("branch", "--")):
+            p = tr[role]
+            ax.plot(p[:, 0], p[:, 1], p[:, 2], ls, color=colours.get(method, "k"), lw=1.5,
+                    label=f"{method} ({role} arm){'' if tr['success'] else ' ✗'}" if role == "tomato" else None)
+        if method == "rrt" and tr["violation"].any():
+            v = tr["violation"]
+            for role in ("tomato", "branch"):
+                p = tr[role][v]
+                ax.scatter(p[:, 0], p[:, 1], p[:, 2], color="red", marker="x", s=25,
+                           label="RRT outside θ ≤ 10° / d ≤ 10 mm" if role == "tomato" else None)
+    u, v = np.mgrid[0:2 * np.pi:20j, 0:np.pi:10j]
+    c, r = np.array(scene.tomato_center), scene.tomato_radius
+    ax.plot_wireframe(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v), c[2] + r * np.cos(v),
+                      color="red", lw=0.3)
+    b = np.array([scene.branch_start, scene.branch_end])
+    ax.plot(b[:, 0], b[:, 1], b[:, 2], color="darkgreen", lw=4, label="branch")
+    pts = np.vstack([tr[r] for tr in traces.values() for r in ("tomato", "branch")] + [b])
+    ax.set_box_aspect(np.ptp(pts, axis=0) + 1e-3)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(f"scene {scene.seed}: TCP paths (solid: tomato arm, dashed: branch arm)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run_compare(seeds: list[int], json_path: Path, rrt_time_limit: float = 5.0) -> dict:
+    from sim.scenebank import load_or_sample
+
+    report, traces = compare(seeds, rrt_time_limit)
+    json_path = Path(json_path)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    md = markdown_table(report)
+    json_path.with_suffix(".md").write_text(
+        f"Scenes {report['seeds']} ({report['episodes']}), `harvest compare --seeds {report['seeds']}`\n\n" + md)
+    scene = load_or_sample([report["picture_seed"]])[0]
+    picture(report, traces, scene, json_path.with_suffix(".png"))
+    json_path.write_text(json.dumps(report, indent=2) + "\n")
+    report["files"] = {"json": str(json_path), "markdown": str(json_path.with_suffix(".md")),
+                       "picture": str(json_path.with_suffix(".png"))}
+    print(md)
+    return report
+

@@ -1,0 +1,102 @@
+"""Scoring of the shipped perception on frames rendered from scene seeds (never from files).
+
+`eval_segmenter`: confusion-matrix metrics of the ONNX segmenter at camera resolution.
+`bench_perception`: segmenter → `controller.perception.Localizer` → errors against the true tomato
+centre, radius and branch grasp point, and the time of each stage (`harvest bench perception`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller.perception import Localizer, NoTarget
+from controller.segmentation import CLASSES, OnnxSegmenter, confusion, seg_metrics
+from sim.dataset import FrameRenderer, visible_fraction
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
+DEFAULT_SEGMENTER = MODELS / "segmenter.onnx"
+
+
+def _pct(v, ps=(50, 95, 99)) -> dict:
+    v = np.asarray(v, float)
+    if v.size == 0:
+        return {}
+    return {**{f"p{p}": float(np.percentile(v, p)) for p in ps}, "median": float(np.median(v)),
+            "max": float(v.max()), "mean": float(v.mean())}
+
+
+def eval_segmenter(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    seg = OnnxSegmenter(model)
+    conf = np.zeros((len(CLASSES), len(CLASSES)), np.int64)
+    t0 = time.perf_counter()
+    with FrameRenderer() as r:
+        for seed in tqdm(seeds, desc="eval-seg", disable=not progress, mininterval=5):
+            s = r.render(seed)
+            conf += confusion(seg(s.frame.rgb, s.frame.depth), s.frame.mask)
+    out = seg_metrics(conf)
+    out.update({"frames": len(seeds), "seeds": [seeds[0], len(seeds)], "model": Path(model).name,
+                "model_sha256": seg.card.get("sha256"), "resolution": [640, 480],
+                "confusion": conf.tolist(), "wall_s": time.perf_counter() - t0,
+                "note": "synthetic frames rendered by sim/dataset.py, not real photos"})
+    return out
+
+
+def bench_perception(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, progress: bool = True,
+                     mask_source: str = "segmenter") -> dict:
+    """Localisation errors (mm) and stage times (ms) over frames of `seeds`."""
+    from tqdm import tqdm
+
+    seg = OnnxSegmenter(model) if mask_source == "segmenter" else None
+    rec: dict[str, list] = {k: [] for k in ("tomato_mm", "branch_mm", "radius_mm", "seg_ms", "geo_ms", "dist",
+                                            "visible", "total_ms")}
+    failures: dict[str, int] = {}
+    with FrameRenderer() as r:
+        warm = r.render(seeds[0]).frame  # imports and first-call allocations stay out of the timings
+        Localizer(warm.intrinsics, warm.cam_to_robot).locate(warm.depth, warm.mask)
+        if seg is not None:
+            seg(warm.rgb, warm.depth)
+        for seed in tqdm(seeds, desc="bench perception", disable=not progress, mininterval=5):
+            s = r.render(seed)
+            f = s.frame
+            loc = Localizer(f.intrinsics, f.cam_to_robot)
+            depth_mm = np.clip(np.round(f.depth * 1000), 0, 65535).astype(np.uint16)
+            t0 = time.perf_counter()
+            mask = seg(f.rgb, depth_mm) if seg is not None else f.mask
+            t1 = time.perf_counter()
+            res = loc.locate(depth_mm, mask)
+            t2 = time.perf_counter()
+            rec["seg_ms"].append((t1 - t0) * 1e3)
+            rec["geo_ms"].append((t2 - t1) * 1e3)
+            rec["total_ms"].append((t2 - t0) * 1e3)
+            if isinstance(res, NoTarget):
+                failures[res.reason] = failures.get(res.reason, 0) + 1
+                continue
+            t = s.truth
+            rec["tomato_mm"].append(1e3 * float(np.linalg.norm(res.tomato_center - t["tomato_center"])))
+            rec["branch_mm"].append(1e3 * float(np.linalg.norm(res.branch_point - t["branch_point"])))
+            rec["radius_mm"].append(1e3 * abs(res.tomato_radius - t["tomato_radius"]))
+            rec["dist"].append(t["tomato_distance"])
+            rec["visible"].append(visible_fraction(s))
+    dist = np.array(rec["dist"])
+    band = (dist >= 0.4) & (dist <= 0.8)
+    tom = np.array(rec["tomato_mm"])
+    out = {
+        "frames": len(seeds), "seeds": [seeds[0], len(seeds)], "mask_source": mask_source,
+        "located": len(rec["tomato_mm"]), "no_target": failures,
+        "tomato_center_error_mm": _pct(tom), "branch_point_error_mm": _pct(rec["branch_mm"]),
+        "radius_error_mm": _pct(rec["radius_mm"]),
+        "tomato_center_error_mm_0.4_0.8m": _pct(tom[band]) if band.any() else {},
+        "frames_in_0.4_0.8m": int(band.sum()),
+        "segment_ms": _pct(rec["seg_ms"]), "geometry_ms": _pct(rec["geo_ms"]), "total_ms": _pct(rec["total_ms"]),
+        "model": Path(model).name if seg is not None else None,
+        "note": "synthetic frames rendered by sim/dataset.py, not real photos; times on this machine",
+    }
+    vis = np.array(rec["visible"])
+    if vis.size:
+        out["tomato_center_error_mm_visible_ge_0.7"] = _pct(tom[vis >= 0.7])
+    return out

@@ -1,0 +1,66 @@
+"""The U-Net-like segmenter (paper §3.4): an encoder-decoder with skip connections, sized for a CPU,
+over RGB-D input (controller.segmentation: the paper segments RGB; depth separates branch and stem).
+
+Encoder: a stride-2 stem, then three stages that halve the resolution and double the channels
+(c, 2c, 4c, 8c at 1/2 … 1/16 of the input). Decoder: at each scale, upsample (bilinear), project
+to the skip's width (1×1), concatenate the skip and fuse (3×3); a last stage at the input
+resolution fuses a light convolution of the image itself, so thin branches (5-8 px wide at
+320×240) keep their edges. Conv-BN-ReLU throughout; BN folds into the convolutions in ONNX.
+"""
+
+from __future__ import annotations
+
+import torch as th
+from torch import nn
+from torch.nn import functional as F
+
+from controller.segmentation import CLASSES, IN_CHANNELS
+
+
+def _cbr(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class _Up(nn.Module):
+    def __init__(self, cin: int, cskip: int) -> None:
+        super().__init__()
+        self.proj = _cbr(cin, cskip, k=1)
+        self.fuse = _cbr(2 * cskip, cskip)
+
+    def forward(self, x: th.Tensor, skip: th.Tensor) -> th.Tensor:
+        x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        return self.fuse(th.cat([self.proj(x), skip], dim=1))
+
+
+class UNetLite(nn.Module):
+    """(N, 4, H, W) normalised RGB-D → (N, len(CLASSES), H, W) logits; H, W divisible by 16."""
+
+    def __init__(self, width: int = 16, n_classes: int = len(CLASSES), in_channels: int = IN_CHANNELS) -> None:
+        super().__init__()
+        c = width
+        self.full = _cbr(in_channels, c // 2)  # at the input resolution
+        self.stem = nn.Sequential(_cbr(in_channels, c, stride=2), _cbr(c, c))  # 1/2
+        self.enc2 = nn.Sequential(_cbr(c, 2 * c, stride=2), _cbr(2 * c, 2 * c))  # 1/4
+        self.enc3 = nn.Sequential(_cbr(2 * c, 4 * c, stride=2), _cbr(4 * c, 4 * c))  # 1/8
+        self.enc4 = nn.Sequential(_cbr(4 * c, 8 * c, stride=2), _cbr(8 * c, 8 * c))  # 1/16
+        self.up3 = _Up(8 * c, 4 * c)
+        self.up2 = _Up(4 * c, 2 * c)
+        self.up1 = _Up(2 * c, c)
+        self.up0 = _Up(c, c // 2)
+        self.head = nn.Conv2d(c // 2, n_classes, 1)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        s0 = self.full(x)
+        s1 = self.stem(x)
+        s2 = self.enc2(s1)
+        s3 = self.enc3(s2)
+        y = self.enc4(s3)
+        y = self.up3(y, s3)
+        y = self.up2(y, s2)
+        y = self.up1(y, s1)
+        y = self.up0(y, s0)
+        return self.head(y)
+
+
+def n_params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

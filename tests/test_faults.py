@@ -1,0 +1,271 @@
+"""The fault matrix: each fault injected into the simulated hardware during a real harvest attempt.
+
+For every fault: the expected outcome (state and cause) is asserted, the arms stop within the stated
+bound after the fault, and every attempt recorded before it is still in the SQLite store.
+
+| fault                         | expected outcome                                     | arms still within |
+|-------------------------------|------------------------------------------------------|-------------------|
+| JAKA command link drop        | APPROACH fails: HALT_LINK_LOST / HALT_STALE_STATE    | 0.5 s (emulator)  |
+| state feed freeze             | APPROACH fails: HALT_STALE_STATE                     | 1.0 s             |
+| command replies delayed 0.3 s | harvest completes or fails with a named cause        | 1.0 s after end   |
+| protective stop               | APPROACH fails: HALT_PROTECTIVE_STOP                 | 0.6 s (other arm's smooth halt) |
+| e-stop                        | tests/test_hil.py (HALT_ESTOP, reset needed)         |                   |
+| gripper stall                 | tests/test_hil.py (PICK fails: STALL)                |                   |
+| missing CAN heartbeat         | fails before the pick, cause names the gripper       | arms back home    |
+| lost perception (camera)      | PERCEIVE fails: "camera: …"; the arms never move     | no motion         |
+| NaN from the policy           | APPROACH fails: HALT_INVALID                         | 1.0 s             |
+| SIGKILL of the service        | the emulator's link-loss stop                        | 0.5 s             |
+| restart after SIGKILL         | no motion until a fresh handshake (servo_j refused)  | no motion         |
+| SIGTERM, corrupt model, malformed config: tests/test_service.py                                        |
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.records import RecordStore
+from sim.hil import SimulatedRig, hint_policy, score
+from sim.scenebank import load_or_sample
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def rig():
+    r = SimulatedRig()
+    r.harvester = r.connect_controller(hint_policy())
+    yield r
+    r.close()
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return load_or_sample(list(range(1_000_000, 1_000_004)))
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    s = RecordStore(tmp_path_factory.mktemp("rec") / "records.sqlite")
+    yield s
+    s.close()
+
+
+def wait_still(shared, timeout: float = 3.0, still_for: float = 0.06, tol: float = 1e-5) -> float:
+    """Seconds until the emulated joints stop changing (stay within `tol` rad for `still_for` s)."""
+    t0 = time.monotonic()
+    last, since = shared.q.copy(), time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        time.sleep(0.01)
+        q = shared.q.copy()
+        if np.abs(q - last).max() > tol:
+            last, since = q, time.monotonic()
+        elif time.monotonic() - since >= still_for:
+            return since - t0
+    return float("inf")
+
+
+def during_approach(rig, action, delay: float = 0.4) -> dict:
+    """Run `action()` `delay` s into the approach; return when it ran and how long the arms took to stop."""
+    out: dict = {}
+
+    def run():
+        t_end = time.monotonic() + 20
+        while rig.harvester.state != "APPROACH" and time.monotonic() < t_end:
+            time.sleep(0.005)
+        time.sleep(delay)
+        out["state_at_fault"] = rig.harvester.state
+        action()
+        out["stop_s"] = wait_still(rig.emu.shared)
+
+    th = threading.Thread(target=run)
+    th.start()
+    out["thread"] = th
+    return out
+
+
+def harvest_with(rig, store, scene, name, action=None, delay: float = 0.4):
+    rig.load(scene)
+    probe = during_approach(rig, action, delay) if action else None
+    att = rig.harvester.harvest(name)
+    if probe:
+        probe["thread"].join(timeout=10)
+    store.add({**att.__dict__})
+    return att, probe
+
+
+def recover(rig):
+    """Clear the emulators' injected conditions; the controller's own recovery (reconnect, clear the
+    protective stop, fresh servo handshake in `Harvester.prepare`) is what the next test relies on."""
+    for e in (rig.emu.left, rig.emu.right):
+        e.inject("unfreeze_feed")
+        e.reply_delay = 0.0
+    time.sleep(0.3)
+
+
+def test_link_drop_mid_approach(rig, store, scenes):
+    att, probe = harvest_with(rig, store, scenes[0], "link", lambda: rig.emu.left.inject("drop_link"))
+    assert probe["state_at_fault"] == "APPROACH"
+    assert att.failure_state == "APPROACH" and att.failure_cause in ("HALT_LINK_LOST", "HALT_STALE_STATE"), att
+    assert probe["stop_s"] <= 0.5
+    recover(rig)
+
+
+def test_state_feed_freeze(rig, store, scenes):
+    def freeze():
+        rig.emu.left.inject("freeze_feed")
+        rig.emu.right.inject("freeze_feed")
+
+    att, probe = harvest_with(rig, store, scenes[1], "freeze", freeze)
+    recover(rig)
+    assert att.failure_state == "APPROACH" and att.failure_cause in ("HALT_STALE_STATE", "HALT_LINK_LOST"), att
+    assert probe["stop_s"] <= 1.0
+
+
+def test_delayed_replies_end_cleanly(rig, store, scenes):
+    def slow():
+        rig.emu.left.reply_delay = 0.3
+
+    att, probe = harvest_with(rig, store, scenes[2], "delay", slow)
+    recover(rig)
+    assert att.outcome in ("success", "failed")
+    if att.outcome == "failed":
+        assert att.failure_state and att.failure_cause  # one named cause
+    assert wait_still(rig.emu.shared) <= 1.0
+
+
+def test_protective_stop(rig, store, scenes):
+    att, probe = harvest_with(rig, store, scenes[3], "pstop", lambda: rig.emu.right.inject("protective_stop"))
+    assert att.failure_state == "APPROACH" and att.failure_cause == "HALT_PROTECTIVE_STOP", att
+    assert probe["stop_s"] <= 0.6
+
+
+def test_missing_heartbeat(rig, store, scenes):
+    rig.grippers["branch"].inject("mute_heartbeat")
+    try:
+        att, _ = harvest_with(rig, store, scenes[0], "heartbeat")
+    finally:
+        rig.grippers["branch"].inject("clear")
+    assert att.outcome == "failed"
+    assert att.failure_state in ("PREPARE", "PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE"), att
+    assert "branch" in (att.failure_cause or "").lower() or "heartbeat" in (att.failure_cause or "").lower(), att
+    assert wait_still(rig.emu.shared) <= 1.0
+    time.sleep(0.5)  # heartbeats resume
+
+
+def test_lost_perception_never_moves(rig, store, scenes):
+    rig.load(scenes[1])
+    q0 = rig.emu.shared.q.copy()
+    rig.camera.fail_next = 10
+    try:
+        att = rig.harvester.harvest("camera")
+    finally:
+        rig.camera.fail_next = 0
+    store.add({**att.__dict__})
+    assert att.failure_state == "PERCEIVE" and att.failure_cause.startswith("camera"), att
+    assert np.abs(rig.emu.shared.q - q0).max() < 1e-4
+
+
+def test_nan_from_the_policy(rig, store, scenes):
+    good = rig.harvester.policy
+    calls = {"n": 0}
+
+    def poisoned(obs):
+        calls["n"] += 1
+        a = np.asarray(good(obs), dtype=float)
+        return np.full_like(a, np.nan) if calls["n"] > 20 else a
+
+    rig.harvester.policy = poisoned
+    try:
+        att, _ = harvest_with(rig, store, scenes[2], "nan")
+    finally:
+        rig.harvester.policy = good
+    assert att.failure_state == "APPROACH" and att.failure_cause == "HALT_INVALID", att
+    assert wait_still(rig.emu.shared) <= 1.0
+
+
+def test_nothing_recorded_is_lost(store):
+    names = [r["scene_id"] for r in store.attempts()]
+    assert {"link", "freeze", "delay", "pstop", "heartbeat", "camera", "nan"} <= set(names)
+    db = sqlite3.connect(str(store.path))
+    assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    db.close()
+
+
+# ---------------------------------------------------------------------- the service process
+def _service_config(tmp: Path, rig: SimulatedRig, channel: str) -> Path:
+    from sim.policies import MODELS
+
+    e = rig.emu
+    text = f"""[arms.left]
+host = "127.0.0.1"
+command_port = {e.left.command_port}
+state_port = {e.left.state_port}
+[arms.right]
+host = "127.0.0.1"
+command_port = {e.right.command_port}
+state_port = {e.right.state_port}
+[camera]
+port = {rig.camera.port}
+[can]
+interface = "udp_multicast"
+channel = "{channel}"
+[models]
+policy = "{MODELS / 'policy-decoupled.onnx'}"
+[rates]
+realtime = false
+[safety]
+max_state_age_s = 0.2
+max_tracking_error_rad = 0.25
+[records]
+path = "{tmp / 'records.sqlite'}"
+[service]
+idle_s = 0.2
+"""
+    path = tmp / "harvester.toml"
+    path.write_text(text)
+    return path
+
+
+def test_sigkill_of_the_service_stops_the_arms_and_a_restart_needs_a_handshake(tmp_path, scenes):
+    from controller.endeffectors.bus import BusConfig
+
+    channel = f"239.74.{int(time.time()) % 200 + 20}.7"
+    rig = SimulatedRig(bus=BusConfig(interface="udp_multicast", channel=channel))
+    try:
+        rig.load(scenes[0])
+        cfg = _service_config(tmp_path, rig, channel)
+        proc = subprocess.Popen([sys.executable, "-m", "controller", "--config", str(cfg)], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        home = rig.emu.shared.q.copy()
+        t_end = time.monotonic() + 90
+        while time.monotonic() < t_end and np.abs(rig.emu.shared.q - home).max() < np.radians(3):
+            time.sleep(0.01)  # wait until the service is moving the arms
+        assert np.abs(rig.emu.shared.q - home).max() >= np.radians(3), "the service never moved the arms"
+        proc.kill()
+        proc.wait(timeout=10)
+        assert wait_still(rig.emu.shared) <= 0.5
+        assert not rig.emu.left.servo and not rig.emu.right.servo  # link loss left servo mode
+        # a new client that skips the handshake cannot move the arm
+        q_before = rig.emu.shared.q.copy()
+        with socket.create_connection(("127.0.0.1", rig.emu.left.command_port), timeout=2) as s:
+            s.sendall(json.dumps({"cmdName": "servo_j", "relFlag": 1, "jointPosition": [0.01] * 6}).encode())
+            reply = json.loads(s.recv(4096).decode())
+        assert reply["errorCode"] != "0"
+        time.sleep(0.2)
+        assert np.abs(rig.emu.shared.q - q_before).max() < 1e-6
+        # records written before the kill are intact
+        db = sqlite3.connect(str(tmp_path / "records.sqlite"))
+        assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        db.close()
+    finally:
+        rig.close()

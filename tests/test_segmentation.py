@@ -1,0 +1,117 @@
+"""Segmenter: metrics, the shared pre-processing, a tiny training run, ONNX export, parity and the
+checked runtime."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+
+from controller.runtime import FINGERPRINT_KEY, ModelError
+from controller.segmentation import (INPUT_HEIGHT, INPUT_WIDTH, OnnxSegmenter, confusion, logits_to_mask, preprocess,
+                                     seg_metrics)
+
+
+def test_metrics_from_the_confusion_matrix():
+    truth = np.array([0, 0, 0, 0, 1, 1, 2, 2])
+    pred = np.array([0, 0, 0, 1, 1, 1, 2, 0])
+    conf = confusion(pred, truth)
+    assert conf.tolist() == [[3, 1, 0], [0, 2, 0], [1, 0, 1]]
+    m = seg_metrics(conf)
+    assert m["pixel_accuracy"] == pytest.approx(6 / 8)
+    assert m["iou"]["background"] == pytest.approx(3 / 5) and m["iou"]["tomato"] == pytest.approx(2 / 3)
+    assert m["iou"]["branch"] == pytest.approx(1 / 2)
+    pe = (4 * 4 + 2 * 3 + 2 * 1) / 64
+    assert m["kappa"] == pytest.approx((6 / 8 - pe) / (1 - pe))
+    perfect = seg_metrics(confusion(truth, truth))
+    assert perfect["miou"] == 1.0 and perfect["kappa"] == 1.0
+
+
+def test_preprocess_checks_its_input():
+    depth = np.full((480, 640), 700, np.uint16)
+    depth[0, 0] = 0
+    x = preprocess(np.zeros((480, 640, 3), np.uint8), depth)
+    assert x.shape == (1, 4, INPUT_HEIGHT, INPUT_WIDTH) and x.dtype == np.float32
+    assert abs(x[0, 3, 5, 5]) < 1e-6 and x[0, 3, 0, 0] < -2  # 0.7 m → 0; a hole stands out
+    assert np.allclose(preprocess(np.zeros((480, 640, 3), np.uint8), depth / 1000.0), x, atol=1e-5)  # mm or m
+    for bad in (np.zeros((480, 640), np.uint8), np.zeros((480, 640, 3), np.float32), "frame"):
+        with pytest.raises(ValueError, match="colour image"):
+            preprocess(bad, depth)
+    for bad in (np.zeros((240, 320), np.uint16), np.zeros((480, 640), np.int32), None):
+        with pytest.raises(ValueError, match="depth"):
+            preprocess(np.zeros((480, 640, 3), np.uint8), bad)
+
+
+def test_logits_to_mask_upsamples():
+    logits = np.zeros((3, 240, 320), np.float32)
+    logits[1, :, :160] = 5.0
+    logits[2, :, 160:] = 5.0
+    m = logits_to_mask(logits, 480, 640)
+    assert m.shape == (480, 640) and m[:, :300].max() == 1 and m[:, 340:].min() == 2
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from sim.dataset import write_split
+    from sim.train_seg import SegArgs, train_segmenter
+
+    d = tmp_path_factory.mktemp("seg")
+    write_split("train", 4, d / "frames", progress=False)
+    write_split("val", 2, d / "frames", progress=False)
+    args = SegArgs(data=str(d / "frames"), run=str(d / "run"), epochs=2, batch=2, width=8, threads=1)
+    run = train_segmenter(args)
+    return d, run, args
+
+
+def test_training_writes_checkpoints_curves_and_resumes(trained):
+    from sim.train_seg import SegArgs, train_segmenter
+
+    d, run, args = trained
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 3 and "val_miou" in rows[0]
+    assert (run / "best.pt").exists() and (run / "curves.png").exists()
+    with pytest.raises(ValueError, match="already holds a run"):
+        train_segmenter(args)
+    more = SegArgs(**{**args.__dict__, "epochs": 3, "resume": True})
+    train_segmenter(more)
+    assert len((run / "metrics.csv").read_text().splitlines()) == 4  # one more epoch, not three
+
+
+def test_export_parity_and_checked_runtime(trained, tmp_path):
+    from export.segmenter import argmax_parity, export_segmenter
+    from sim.dataset import FrameRenderer
+    from sim.train_seg import load_segmenter
+
+    _, run, _ = trained
+    model = load_segmenter(run / "best.pt")
+    path = tmp_path / "segmenter.onnx"
+    card = export_segmenter(model, path, {"trained": "test"})
+    onnx.checker.check_model(onnx.load(str(path)))
+    with FrameRenderer() as r:
+        frames = [(f.rgb, f.depth) for f in (r.render(s).frame for s in (900_500, 900_501))]
+    par = argmax_parity(model, path, frames)
+    assert par["argmax_agreement"] >= 0.999 and par["max_abs_logit_diff"] < 1e-3
+    seg = OnnxSegmenter(path)
+    mask = seg(*frames[0])
+    assert mask.shape == (480, 640) and mask.dtype == np.uint8 and set(np.unique(mask)) <= {0, 1, 2}
+    # a corrupted file and a foreign fingerprint are refused
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(path.read_bytes()[:-10] + b"0123456789")
+    bad.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="SHA-256"):
+        OnnxSegmenter(bad)
+    m = onnx.load(str(path))
+    for p in m.metadata_props:
+        if p.key == FINGERPRINT_KEY:
+            fp = json.loads(p.value)
+            fp["channels"] = ["R", "G", "B"]
+            p.value = json.dumps(fp)
+    foreign = tmp_path / "foreign.onnx"
+    onnx.save(m, str(foreign))
+    from controller.runtime import sha256_file
+
+    foreign.with_suffix(".json").write_text(json.dumps({**card, "sha256": sha256_file(foreign)}))
+    with pytest.raises(ModelError, match="different channels"):
+        OnnxSegmenter(foreign)
