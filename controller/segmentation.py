@@ -95,9 +95,12 @@ def seg_metrics(conf: np.ndarray) -> dict:
 
 # ---------------------------------------------------------------------- runtime
 class OnnxSegmenter:
-    """RGB-D frame → class mask at the frame's size, through the checked ONNX model."""
+    """RGB-D frame → class mask at the frame's size, through the checked ONNX model.
 
-    def __init__(self, path: str | Path, threads: int = 1) -> None:
+    Two intra-op threads by default: perception runs in PERCEIVE, outside the 30 Hz cycle, when
+    nothing else on the robot PC needs the second core."""
+
+    def __init__(self, path: str | Path, threads: int = 2) -> None:
         from controller.runtime import ModelError, open_checked
 
         self.path = Path(path)

@@ -68,6 +68,7 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
         "seed": arch_info["seed"],
         "steps": steps,
         "wall_s": round(wall, 1),
+        "wall_s_total": round(wall + state.get("pretrain_s", 0.0), 1),
         "checkpoint": checkpoint,
         "validation_at_checkpoint": val,
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + ", 2 CPU cores, no GPU",

@@ -50,7 +50,8 @@ def bench_inference(n: int = 5000) -> dict:
 
         rng = np.random.default_rng(0)
         frame = (rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), rng.integers(300, 1500, (480, 640)).astype(np.uint16))
-        ort_seg, torch_seg = OnnxSegmenter(seg_onnx), load_segmenter(seg_pt)
+        ort_seg, torch_seg = OnnxSegmenter(seg_onnx, threads=1), load_segmenter(seg_pt)
+        ort_seg2 = OnnxSegmenter(seg_onnx, threads=2)
         m = max(20, n // 50)  # a frame costs ~10^4 times a policy call
 
         def torch_logits(f):
@@ -60,6 +61,10 @@ def bench_inference(n: int = 5000) -> dict:
         out["segmenter_onnx_ms"] = _lat(lambda f: ort_seg.logits(*f), frame, m, warm=5)
         out["segmenter_torch_ms"] = _lat(torch_logits, frame, m, warm=5)
         out["segmenter_onnx_mask_ms"] = _lat(lambda f: ort_seg(*f), frame, m, warm=5)
+        out["segmenter_onnx_2threads_ms"] = _lat(lambda f: ort_seg2.logits(*f), frame, m, warm=5)
+        th.set_num_threads(2)
+        out["segmenter_torch_2threads_ms"] = _lat(torch_logits, frame, m, warm=5)
+        th.set_num_threads(1)
         out["segmenter_note"] = ("logits: resize + normalise + network on one 640x480 RGB-D frame; mask: also the "
                                  "bilinear upsampling and argmax to 640x480")
     else:

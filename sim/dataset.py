@@ -267,7 +267,8 @@ def read_index(root: Path) -> list[dict]:
             files = rec["files"]
             if not all(isinstance(files[k], str) and ".." not in files[k] for k in ("color", "depth", "mask")):
                 raise ValueError("bad file names")
-            int(rec["seed"])
+            if isinstance(rec["seed"], bool) or not isinstance(rec["seed"], int) or rec["seed"] < 0:
+                raise ValueError(f"seed {rec['seed']!r} is not a scene seed")
         except (ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"{path}:{n}: malformed frame record ({exc})") from None
         frames.append(rec)

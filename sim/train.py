@@ -389,6 +389,7 @@ def train(args: TrainArgs) -> Path:
     """Train (or resume) one run; returns the run directory."""
     if args.preset not in PRESETS:
         raise ValueError(f"unknown preset {args.preset!r}; expected one of {sorted(PRESETS)}")
+    t_run = time.time()
     if args.arch not in ("decoupled", "mlp"):
         raise ValueError(f"unknown architecture {args.arch!r}; expected decoupled or mlp")
     th.set_num_threads(args.threads)
@@ -446,6 +447,8 @@ def train(args: TrainArgs) -> Path:
         reset = True
     model.set_logger(configure(str(run_dir), ["csv", "tensorboard"]))
     monitor = TrainMonitor(args, run_dir, args.steps)
+    if reset:  # demonstrations, behaviour cloning and DAgger happen before the monitored SAC phase
+        monitor.state["pretrain_s"] = round(time.time() - t_run, 1)
     remaining = max(0, args.steps - model.num_timesteps)
     if remaining:
         model.learn(total_timesteps=remaining, callback=monitor, reset_num_timesteps=reset, log_interval=10)

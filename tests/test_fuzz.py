@@ -70,3 +70,27 @@ def test_scene_loader_raises_valueerror_only(d):
         Scene.from_dict(json.loads(json.dumps(d)))
     except ValueError:
         pass
+
+
+_record = st.fixed_dictionaries({
+    "seed": st.one_of(st.integers(-5, 10**7), st.text(max_size=5), st.none(), st.floats(allow_nan=True)),
+    "files": st.one_of(st.dictionaries(st.sampled_from(["color", "depth", "mask"]),
+                                       st.one_of(st.text(max_size=12), st.integers(), st.none())),
+                       st.text(max_size=5), st.none()),
+})
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(_record.map(json.dumps), st.text(max_size=40)), max_size=6))
+def test_dataset_index_reader_raises_valueerror_only(tmp_path_factory, lines):
+    from sim.dataset import read_index
+
+    d = tmp_path_factory.mktemp("idx")
+    (d / "frames.jsonl").write_text("\n".join(lines))
+    try:
+        frames = read_index(d)
+    except ValueError:
+        return
+    for f in frames:  # what it accepts is usable: integer seeds, three relative file names
+        int(f["seed"])
+        assert all(".." not in f["files"][k] for k in ("color", "depth", "mask"))
