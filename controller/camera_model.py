@@ -59,11 +59,15 @@ def project(points: np.ndarray, intr: Intrinsics, cam_to_robot: np.ndarray) -> t
 
 def backproject(depth_m: np.ndarray, intr: Intrinsics, mask: np.ndarray | None = None) -> np.ndarray:
     """Camera-frame points (N, 3) of the valid (finite, > 0) depth pixels, optionally masked."""
-    valid = np.isfinite(depth_m) & (depth_m > 0)
-    if mask is not None:
-        valid &= mask
-    vs, us = np.nonzero(valid)
-    z = depth_m[vs, us]
+    if mask is not None:  # look at the masked pixels only
+        vs, us = np.nonzero(mask)
+        z = depth_m[vs, us]
+        ok = np.isfinite(z) & (z > 0)
+        vs, us, z = vs[ok], us[ok], z[ok]
+    else:
+        vs, us = np.nonzero(np.isfinite(depth_m) & (depth_m > 0))
+        z = depth_m[vs, us]
+    z = z.astype(np.float64)
     x = (us - intr.cx) * z / intr.fx
     y = (vs - intr.cy) * z / intr.fy
     return np.stack([x, y, z], axis=1)

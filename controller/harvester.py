@@ -339,6 +339,9 @@ class Harvester:
                 pass
         try:
             states = self.arms.states()
+            if path and any(s.protective_stop for s in states.values()) and not any(s.estop for s in states.values()):
+                self.prepare()  # a protective stop (e.g. a contact): clear it, fresh handshake, back out
+                states = self.arms.states()
             if all(s.in_servo and s.link_ok and not (s.estop or s.protective_stop) for s in states.values()) and path:
                 self._follow(list(reversed(path)), "HOME")
         except (AttemptFailed, DriverError) as exc:

@@ -42,7 +42,8 @@ class PerceptionConfig:
     min_branch_points: int = 25
     min_range: float = 0.15  # m, depth window of the camera
     max_range: float = 2.0
-    ransac_iters: int = 200
+    ransac_iters: int = 200  # sphere hypotheses
+    line_iters: int = 100  # branch-line hypotheses
     seed: int = 0
 
 
@@ -79,7 +80,7 @@ def _validate(depth: np.ndarray, mask: np.ndarray, intr: Intrinsics) -> str | No
 
 def depth_in_metres(depth: np.ndarray) -> np.ndarray:
     """uint16 mm → float m; float stays m. Non-finite and non-positive values become 0 (no return)."""
-    d = depth.astype(np.float64) / 1000.0 if depth.dtype == np.uint16 else depth.astype(np.float64)
+    d = depth * np.float32(1e-3) if depth.dtype == np.uint16 else depth.astype(np.float32)
     d[~np.isfinite(d) | (d <= 0)] = 0.0
     return d
 
@@ -170,7 +171,7 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
     n = len(points)
     if n < cfg.min_branch_points:
         return None
-    pairs = rng.integers(0, n, (cfg.ransac_iters, 2))  # a repeated point gives length 0: skipped
+    pairs = rng.integers(0, n, (cfg.line_iters, 2))  # a repeated point gives length 0: skipped
     d = points[pairs[:, 1]] - points[pairs[:, 0]]
     length = np.linalg.norm(d, axis=1)
     keep = length >= 0.02
@@ -270,9 +271,9 @@ class Localizer:
             return NoTarget(why)
         cfg = self.cfg
         rng = np.random.default_rng(cfg.seed)
-        d = depth_in_metres(depth)
+        d = depth_in_metres(depth)  # float32 m, 0 = no return or outside the camera's range
         d[(d < cfg.min_range) | (d > cfg.max_range)] = 0.0
-        if not np.any(d > 0):
+        if not d.any():
             return NoTarget("no valid depth in the frame")
         tom_px = mask == CLASS_TOMATO
         if not tom_px.any():

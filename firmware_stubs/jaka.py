@@ -7,7 +7,8 @@ text buffer), its own reply formatting (errorCode first, ", "/": " separators as
 Modelled: power (delay), enable (asynchronous), servo mode (asynchronous, can be made to fail),
 `servo_j` executed per 8 ms cycle over stepNum cycles with relFlag 0/1, a first-order tracking
 lag, faults on too-large increments (0x1N8612) and on a stream that stops mid-motion (0x108483),
-collisions in the world (protective stop 0x0F0034), e-stop (0x309082), `clear_error`, one
+collisions in the world (protective stop 0x0F0034 when a contact begins; contacts present at
+`clear_error` do not stop the arm again, so it can be moved off), e-stop (0x309082), `clear_error`, one
 command client at a time (a new one replaces the old), and the state feed pushed at a
 configurable period. When the command link drops in servo mode the arm stops within
 `link_timeout` (the controller's network-exception stop) and leaves servo mode.
@@ -110,6 +111,7 @@ class JakaEmulator:
         self._last_servo = 0.0
         self._link_lost_at: float | None = None
         self._joint_move: tuple[np.ndarray, float] | None = None
+        self._known_contacts: set[tuple[str, str]] = set()  # contacts acknowledged by clear_error
         self.stats = {"servo_j": 0, "commands": 0, "garbage": 0, "clients": 0}
 
     # ------------------------------------------------------------------ lifecycle
@@ -404,6 +406,7 @@ class JakaEmulator:
         if self.estop:
             return _env("2", "call clear_error failed: emergency stop", n)
         self.errcode, self.errmsg, self.protective = "0x0", "", False
+        self._known_contacts = {(c.a, c.b) for c in self.shared.set_arm(self.arm, self.q)}
         return _env("0", "", n)
 
     def _cmd_emergency_stop_status(self, n, o):
@@ -454,9 +457,15 @@ class JakaEmulator:
                         self._joint_move = None
                 self.q = self.q + alpha * (self.q_cmd - self.q)
                 contacts = self.shared.set_arm(self.arm, self.q)
-                if contacts and not self.protective:
-                    c = contacts[0]
+                pairs = {(c.a, c.b) for c in contacts}
+                new = [c for c in contacts if (c.a, c.b) not in self._known_contacts]
+                if new and not self.protective:
+                    # like the real collision detection (unexpected external torque), a contact
+                    # stops the arm when it happens; contacts present when the error was cleared
+                    # do not stop it again, so the arm can be moved off the obstacle
+                    c = new[0]
                     self._fault(ERR_COLLISION, f"collision detected ({c.a} / {c.b})", protective=True)
+                self._known_contacts &= pairs  # a contact that ended is new again next time
             delay = nxt - time.monotonic()
             if delay > 0:
                 time.sleep(delay)

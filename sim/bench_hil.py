@@ -168,6 +168,7 @@ def run_hil_condition(workdir: Path, seeds: list[int], policy: Path, segmenter: 
         for h in hogs:
             h.kill()
     scenes = sr.finished()[: len(seeds)]
+    (workdir / "scenes.jsonl").write_text("".join(json.dumps(x) + "\n" for x in sr.finished()))
     out = {"episodes": len(scenes), "cpu_load_processes": load,
            "success_rate": sum(s["picked"] for s in scenes) / len(scenes),
            "scenes_timed_out": sum(s["timed_out"] for s in scenes),
@@ -227,7 +228,8 @@ def soak(minutes: float, out_dir: Path, policy: Path, segmenter: Path | None, se
     report = {
         "minutes": minutes, "scenes": len(scenes), "success_rate": (sum(s["picked"] for s in scenes) / len(scenes))
         if scenes else None, **stats,
-        "rss_mb": {"first": float(rss[0]) if rss.size else None, "last": float(rss[-1]) if rss.size else None,
+        "rss_mb": {"after_1_min": next((s["rss_mb"] for s in samples if s["t_s"] >= 60 and s["rss_mb"]), None),
+                   "last": float(rss[-1]) if rss.size else None,
                    "max": float(rss.max()) if rss.size else None,
                    "growth_second_half_mb": float(rss[-1] - rss[half]) if rss.size > 2 else None},
         "lateness_p99_first_half_ms": float(np.median(per_attempt_p99[:k])) if per_attempt_p99 else None,

@@ -52,6 +52,7 @@ class SimulatedRig:
         self.kin = DualArmKinematics()
         self._stop = threading.Event()
         self.picked = False
+        self._opened_on_scene = False
         threading.Thread(target=self._monitor, name="rig-monitor", daemon=True).start()
 
     def _camera_state(self):
@@ -66,10 +67,7 @@ class SimulatedRig:
         """
         if hasattr(self, "_controller"):
             self._controller[0].leave_servo()
-        with self.emu.shared.lock:
-            self.emu.world.load_scene(scene)
-            self.scene = scene
-            self.picked = False
+        self.swap_scene(scene)
         home = DEFAULT_MODEL.home_dual()
         self.emu.left.teleport(home[:6])
         self.emu.right.teleport(home[6:])
@@ -88,14 +86,26 @@ class SimulatedRig:
             t_near = np.linalg.norm(tcp[scene.tomato_arm] - scene.tomato_center) <= DEFAULT_TASK.success_radius
             b_near = np.linalg.norm(tcp[scene.branch_arm] - scene.branch_point) <= DEFAULT_TASK.success_radius
             tg, bg = self.grippers["tomato"], self.grippers["branch"]
+            if tg.state not in ("DETACHING", "DETACHED") and not self.picked:
+                self._opened_on_scene = True  # not (or no longer) carrying the previous plant's fruit
             if tg.state in ("OPEN", "OPENING", "CLOSING") and not self.picked:
                 tg.object_width = 2 * scene.tomato_radius if t_near else None
             if bg.state in ("OPEN", "OPENING", "CLOSING"):
                 bg.object_width = 2 * scene.branch_radius if b_near else None
-            if tg.state == "DETACHED" and not self.picked:
+            if tg.state == "DETACHED" and not self.picked and self._opened_on_scene:
                 with self.emu.shared.lock:
                     self.emu.world.remove_part("tomato")  # the fruit now travels in the gripper
                 self.picked = True
+
+    def swap_scene(self, scene) -> None:
+        """Put `scene`'s plant in the world without touching the arms (the next plant in the row).
+        A pick only counts once the tomato gripper has let go of the previous plant's fruit, so a
+        fruit still carried from there is not taken for this one's."""
+        with self.emu.shared.lock:
+            self.emu.world.load_scene(scene)
+            self.scene = scene
+            self.picked = False
+            self._opened_on_scene = False
 
     def connect_controller(self, policy, models: dict | None = None, config: HarvestConfig | None = None,
                            segment=None) -> Harvester:

@@ -65,10 +65,7 @@ def main(argv: list[str] | None = None) -> int:
                                   "s": round(time.monotonic() - since, 2)}), flush=True)
                 left_home = False
                 k += 1
-                with rig.emu.shared.lock:
-                    rig.emu.world.load_scene(scenes[k % count])
-                    rig.scene = scenes[k % count]
-                    rig.picked = False
+                rig.swap_scene(scenes[k % count])
                 since = time.monotonic()
     finally:
         rig.close()
