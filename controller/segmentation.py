@@ -67,8 +67,6 @@ def logits_to_mask(logits: np.ndarray, height: int, width: int) -> np.ndarray:
     hwc = np.ascontiguousarray(logits.transpose(1, 2, 0), dtype=np.float32)
     if hwc.shape[:2] != (height, width):
         hwc = cv2.resize(hwc, (width, height), interpolation=cv2.INTER_LINEAR)
-    if hwc.shape[2] != 3:
-        return np.argmax(hwc, axis=2).astype(np.uint8)
     l0, l1, l2 = hwc[..., 0], hwc[..., 1], hwc[..., 2]  # three comparisons beat argmax over a short axis
     mask = (l1 > l0).astype(np.uint8)
     mask[l2 > np.maximum(l0, l1)] = 2

@@ -7,6 +7,7 @@ in the metadata. Parity: argmax of ONNX Runtime against torch on rendered frames
 
 from __future__ import annotations
 
+import csv
 import json
 import platform
 import time
@@ -64,8 +65,8 @@ def ship_segmenter(run: Path, checkpoint: str, out_dir: Path, eval_seeds: list[i
     run = Path(run)
     model = load_segmenter(run / checkpoint)
     args = json.loads((run / "args.json").read_text())
-    rows = (run / "metrics.csv").read_text().splitlines()
-    wall = float(rows[-1].split(",")[1]) if len(rows) > 1 else None
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    wall = float(rows[-1]["wall_s"]) if rows else None
     ck = th.load(run / checkpoint, weights_only=False)
     trained = {
         "command": f"harvest train-seg --data {args['data']} --run {args['run']} --epochs {args['epochs']} "

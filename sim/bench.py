@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 
-MODELS = Path(__file__).resolve().parent.parent / "models"
+from sim import MODELS
 
 
 def _lat(fn, x, n: int = 5000, warm: int = 200) -> dict:

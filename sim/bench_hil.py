@@ -22,7 +22,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _free_ports(n: int) -> list[int]:
+def free_ports(n: int) -> list[int]:
+    """`n` loopback TCP ports free right now."""
     socks = [socket.socket() for _ in range(n)]
     for s in socks:
         s.bind(("127.0.0.1", 0))
@@ -42,27 +43,30 @@ def _rss_mb(pid: int) -> float | None:
     return None
 
 
-class ServiceRig:
-    """The rig and the service as two processes; `scenes()` yields the rig's per-scene lines."""
+def start_rig(ports: list[int], channel: str, seeds: tuple[int, int], *extra: str) -> tuple[subprocess.Popen, dict]:
+    """`python -m sim.rig` on ports (left cmd, left state, right cmd, right state, camera) and a
+    udp_multicast CAN group; returns the process and its ready line (raises if it did not start)."""
+    p = ports
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim.rig", "--left", f"{p[0]},{p[1]}", "--right", f"{p[2]},{p[3]}",
+         "--camera-port", str(p[4]), "--can-channel", channel, "--scenes", f"{seeds[0]}:{seeds[1]}", *extra],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    ready = proc.stdout.readline()
+    if not ready.startswith("{"):
+        proc.kill()
+        raise RuntimeError("the rig did not start")
+    return proc, json.loads(ready)
 
-    def __init__(self, workdir: Path, seeds: tuple[int, int], policy: Path, segmenter: Path | None,
-                 scene_timeout: float = 60.0, idle_s: float = 0.5) -> None:
-        self.workdir = Path(workdir)
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        p = _free_ports(5)
-        group = f"239.74.{p[0] % 250}.{p[1] % 250}"
-        self.rig = subprocess.Popen(
-            [sys.executable, "-m", "sim.rig", "--left", f"{p[0]},{p[1]}", "--right", f"{p[2]},{p[3]}",
-             "--camera-port", str(p[4]), "--can-channel", group, "--scenes", f"{seeds[0]}:{seeds[1]}",
-             "--scene-timeout", str(scene_timeout), "--advance-on-home"],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        ready = self.rig.stdout.readline()
-        if not ready.startswith("{"):
-            self.close()
-            raise RuntimeError("the rig did not start")
-        self.db = self.workdir / "records.sqlite"
-        seg = f'segmenter = "{segmenter}"\n' if segmenter else ""
-        cfg = f"""[arms.left]
+
+def service_config(path: Path, ports: list[int], channel: str, policy: Path, records: Path,
+                   segmenter: Path | None = None, idle_s: float = 0.5, hil_limits: bool = True) -> Path:
+    """Write the service's TOML for a rig on `ports` (as `start_rig`) and return its path.
+    `hil_limits`: the emulators run in Python on the same 2 cores, so use the HIL safety limits of
+    controller.harvester.HarvestConfig instead of the robot PC's defaults."""
+    p = ports
+    seg = f'segmenter = "{segmenter}"\n' if segmenter else ""
+    safety = "[safety]\nmax_state_age_s = 0.2\nmax_tracking_error_rad = 0.25\n" if hil_limits else ""
+    path.write_text(f"""[arms.left]
 host = "127.0.0.1"
 command_port = {p[0]}
 state_port = {p[1]}
@@ -74,22 +78,32 @@ state_port = {p[3]}
 port = {p[4]}
 [can]
 interface = "udp_multicast"
-channel = "{group}"
+channel = "{channel}"
 [models]
 policy = "{policy}"
 {seg}[rates]
 realtime = false
-[safety]
-# the emulators run in Python on the same 2 cores: the HIL limits of controller.harvester.HarvestConfig
-max_state_age_s = 0.2
-max_tracking_error_rad = 0.25
-[records]
-path = "{self.db}"
+{safety}[records]
+path = "{records}"
 [service]
 idle_s = {idle_s}
-"""
-        self.config = self.workdir / "harvester.toml"
-        self.config.write_text(cfg)
+""")
+    return path
+
+
+class ServiceRig:
+    """The rig and the service as two processes; `scenes()` yields the rig's per-scene lines."""
+
+    def __init__(self, workdir: Path, seeds: tuple[int, int], policy: Path, segmenter: Path | None,
+                 scene_timeout: float = 60.0, idle_s: float = 0.5) -> None:
+        self.workdir = Path(workdir)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        p = free_ports(5)
+        group = f"239.74.{p[0] % 250}.{p[1] % 250}"
+        self.service = None
+        self.rig, _ = start_rig(p, group, seeds, "--scene-timeout", str(scene_timeout), "--advance-on-home")
+        self.db = self.workdir / "records.sqlite"
+        self.config = service_config(self.workdir / "harvester.toml", p, group, policy, self.db, segmenter, idle_s)
         self.log = (self.workdir / "service.log").open("w")
         self.service = subprocess.Popen([sys.executable, "-m", "controller", "--config", str(self.config)], cwd=ROOT,
                                         stdout=self.log, stderr=subprocess.STDOUT)
@@ -108,15 +122,14 @@ idle_s = {idle_s}
         return list(self._lines)
 
     def close(self) -> None:
-        for proc in (getattr(self, "service", None), self.rig):
+        for proc in (self.service, self.rig):
             if proc is not None and proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
                 try:
                     proc.wait(timeout=20)
                 except subprocess.TimeoutExpired:
                     proc.kill()
-        if hasattr(self, "log"):
-            self.log.close()
+        self.log.close()
 
 
 def _load(cores: int) -> list[subprocess.Popen]:
@@ -125,26 +138,24 @@ def _load(cores: int) -> list[subprocess.Popen]:
     return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(cores)]
 
 
-def _loop_stats(db: Path) -> dict:
+def _attempts(db: Path) -> list[dict]:
     from controller.records import RecordStore
 
     store = RecordStore(db)
-    rows = store.attempts()
-    store.close()
-    lat = [r.get("loop", {}).get("wake_lateness_ms", {}) for r in rows]
-    cyc = sum(r.get("loop", {}).get("cycles", 0) for r in rows)
-    missed = sum(r.get("loop", {}).get("missed_cycles", 0) for r in rows)
-    vals = lambda k: [w[k] for w in lat if w.get(k) is not None]  # noqa: E731
-    causes: dict[str, int] = {}
-    for r in rows:
-        if r["outcome"] != "success":
-            c = f"{r.get('failure_state')}: {r.get('failure_cause')}"
-            causes[c] = causes.get(c, 0) + 1
-    return {"attempts": len(rows), "attempt_failures_by_cause": causes,
-            "loop": {"cycles": cyc, "missed_cycles": missed, "missed_fraction": missed / cyc if cyc else None,
-                     "wake_lateness_ms": {"p50": float(np.median(vals("p50"))) if vals("p50") else None,
-                                          "p99": float(np.median(vals("p99"))) if vals("p99") else None,
-                                          "max": float(max(vals("max"))) if vals("max") else None}}}
+    try:
+        return store.attempts()
+    finally:
+        store.close()
+
+
+def _loop_stats(rows: list[dict]) -> dict:
+    """Attempts, their failures by cause and the loop timing, from the service's records."""
+    from sim.hil import summarise_hil
+
+    s = summarise_hil([{**r, "success": r["outcome"] == "success"} for r in rows], 0.0)
+    loop = s["loop"]
+    loop["missed_fraction"] = loop["missed_cycles"] / loop["cycles"] if loop["cycles"] else None
+    return {"attempts": len(rows), "attempt_failures_by_cause": s["failures_by_cause"], "loop": loop}
 
 
 def run_hil_condition(workdir: Path, seeds: list[int], policy: Path, segmenter: Path | None, load: int,
@@ -173,7 +184,7 @@ def run_hil_condition(workdir: Path, seeds: list[int], policy: Path, segmenter: 
            "success_rate": sum(s["picked"] for s in scenes) / len(scenes),
            "scenes_timed_out": sum(s["timed_out"] for s in scenes),
            "scene_s": {"median": float(np.median([s["s"] for s in scenes]))}, "wall_s": time.monotonic() - t0}
-    out.update(_loop_stats(sr.db))
+    out.update(_loop_stats(_attempts(sr.db)))
     return out
 
 
@@ -213,12 +224,8 @@ def soak(minutes: float, out_dir: Path, policy: Path, segmenter: Path | None, se
                 bar.update(int(time.monotonic() - t0) - bar.n)
     finally:
         sr.close()
-    from controller.records import RecordStore
-
-    store = RecordStore(sr.db)
-    rows = store.attempts()
-    store.close()
-    stats = _loop_stats(sr.db)
+    rows = _attempts(sr.db)
+    stats = _loop_stats(rows)
     rss = np.array([s["rss_mb"] for s in samples if s["rss_mb"] is not None])
     half = len(rss) // 2
     per_attempt_p99 = [r.get("loop", {}).get("wake_lateness_ms", {}).get("p99") for r in rows]

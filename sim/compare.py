@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from sim import MODELS
 from sim.env import DualArmHarvestEnv, EnvConfig
 from sim.evaluate import run_episode, summarise
 from sim.rrt import RRTConnectPlanner
 
-MODELS = Path(__file__).resolve().parent.parent / "models"
 METHODS = ("decoupled", "mlp", "rrt", "rrt-constrained")
 
 

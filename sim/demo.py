@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sim import MODELS
 from sim.hil import SimulatedRig, hint_policy, score, summarise_hil
 from sim.scenebank import load_or_sample
 
-MODELS = Path(__file__).resolve().parent.parent / "models"
 
 
 def load_demo_policy(spec: str):

@@ -14,18 +14,19 @@ import numpy as np
 
 from controller.perception import Localizer, NoTarget
 from controller.segmentation import CLASSES, OnnxSegmenter, confusion, seg_metrics
+from sim import MODELS
 from sim.dataset import FrameRenderer, visible_fraction
+from sim.evaluate import _pct as summary_stats
 
-MODELS = Path(__file__).resolve().parent.parent / "models"
 DEFAULT_SEGMENTER = MODELS / "segmenter.onnx"
 
 
-def _pct(v, ps=(50, 95, 99)) -> dict:
+def _pct(v) -> dict:
+    """sim.evaluate's summary (median, p95, max, mean) plus p50 and p99; {} for no values."""
     v = np.asarray(v, float)
     if v.size == 0:
         return {}
-    return {**{f"p{p}": float(np.percentile(v, p)) for p in ps}, "median": float(np.median(v)),
-            "max": float(v.max()), "mean": float(v.mean())}
+    return {**summary_stats(v.tolist()), "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
 
 
 def eval_segmenter(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, progress: bool = True) -> dict:

@@ -15,9 +15,9 @@ import torch as th
 
 from controller.observation import ObservationBuilder
 from controller.runtime import sha256_file  # noqa: F401  (re-exported for export/ship.py)
+from sim import MODELS
 from sim.networks import PRESETS, build_actor_net
 
-MODELS = Path(__file__).resolve().parent.parent / "models"
 th.set_num_threads(1)  # batch-1 inference: one thread is fastest and leaves the other core to the simulator
 SHIPPED = {"decoupled": "policy-decoupled", "mlp": "policy-mlp"}
 

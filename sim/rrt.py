@@ -100,7 +100,8 @@ class RRTConnectPlanner:
         self.checks = 0
         t0 = time.perf_counter()
         home = self.sampler.model.home_dual()
-        self.world.load_scene(scene)
+        if self.world.scene is not scene:
+            self.world.load_scene(scene)
         if self.constrained:
             lines = self.sampler.approach_lines(scene)
             if lines is None:

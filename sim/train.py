@@ -23,6 +23,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from sim.csvlog import append_row
 from sim.env import VALIDATION_SEEDS, DualArmHarvestEnv, EnvConfig, RobustConfig
 from sim.evaluate import evaluate
 from sim.networks import PRESETS, StructuredSACPolicy
@@ -316,13 +317,7 @@ class TrainMonitor(BaseCallback):
             "err_branch_mm": res["final_error_mm"]["branch_arm"]["median"],
             "orientation_ok": res["orientation_ok_fraction"],
         }
-        path = self.run_dir / "eval.csv"
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                w.writeheader()
-            w.writerow(row)
+        append_row(self.run_dir / "eval.csv", row)
         for k, v in row.items():
             if k != "step" and v is not None:
                 self.logger.record(f"eval/{k}", v)
@@ -385,6 +380,15 @@ def plot_curves(run_dir: Path) -> None:
     plt.close(fig)
 
 
+def _configure(model: WarmupSAC, args: TrainArgs, venv) -> None:
+    """The SAC+BC settings that are not saved in an SB3 checkpoint (set on new and resumed runs)."""
+    model.critic_warmup = args.critic_warmup
+    model.bc_alpha = args.bc_alpha
+    model.actor_lr = args.actor_lr
+    if args.bc_replay:
+        model.hint_idx = venv.envs[0].obs_builder.layout.hint_indices
+
+
 def train(args: TrainArgs) -> Path:
     """Train (or resume) one run; returns the run directory."""
     if args.preset not in PRESETS:
@@ -399,11 +403,7 @@ def train(args: TrainArgs) -> Path:
     ckpt = run_dir / "model.zip"
     if args.resume and ckpt.exists():
         model = WarmupSAC.load(ckpt, env=venv, device="cpu")
-        model.critic_warmup = args.critic_warmup
-        model.bc_alpha = args.bc_alpha
-        model.actor_lr = args.actor_lr
-        if args.bc_replay:
-            model.hint_idx = venv.envs[0].obs_builder.layout.hint_indices
+        _configure(model, args, venv)
         saved = json.loads((run_dir / "arch.json").read_text())
         if saved["arch"] != args.arch or saved["layout"] != args.layout or saved["preset"] != args.preset:
             raise ValueError(f"checkpoint in {run_dir} is {saved}, not {args.arch}/{args.preset}/{args.layout}")
@@ -424,11 +424,7 @@ def train(args: TrainArgs) -> Path:
             learning_starts=0 if args.bc_steps else 2_000, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=args.gradient_steps,
             ent_coef=args.ent_fixed if args.ent_fixed is not None else f"auto_{args.ent_init}", target_entropy=-12.0, seed=args.seed, device="cpu", verbose=0,
         )
-        model.critic_warmup = args.critic_warmup
-        model.bc_alpha = args.bc_alpha
-        model.actor_lr = args.actor_lr
-        if args.bc_replay:
-            model.hint_idx = venv.envs[0].obs_builder.layout.hint_indices
+        _configure(model, args, venv)
         (run_dir / "arch.json").write_text(json.dumps(
             {"arch": args.arch, "preset": args.preset, "layout": args.layout, "seed": args.seed}, indent=2))
         (run_dir / "train_args.json").write_text(json.dumps(asdict(args), indent=2))

@@ -25,6 +25,7 @@ from torch.nn import functional as F
 
 from controller.segmentation import (CLASSES, DEPTH_CLIP, DEPTH_MEAN, DEPTH_STD, INPUT_HEIGHT, INPUT_WIDTH, MEAN, STD,
                                      confusion, seg_metrics)
+from sim.csvlog import append_row
 from sim.dataset import read_index
 from sim.segnet import UNetLite, n_params
 
@@ -195,7 +196,7 @@ def train_segmenter(args: SegArgs) -> Path:
         row = {"epoch": epoch + 1, "wall_s": round(wall, 1), "loss": round(float(np.mean(losses)), 4),
                "val_miou": round(m["miou"], 4), "val_accuracy": round(m["pixel_accuracy"], 4),
                "val_kappa": round(m["kappa"], 4), **{f"val_iou_{c}": round(v, 4) for c, v in m["iou"].items()}}
-        _append_csv(run / "metrics.csv", row)
+        append_row(run / "metrics.csv", row)
         print(f"[val] epoch {epoch + 1}: " + " ".join(f"{k} {v}" for k, v in row.items() if k.startswith("val")), flush=True)
         if m["miou"] > best:
             best = m["miou"]
@@ -207,15 +208,6 @@ def train_segmenter(args: SegArgs) -> Path:
         os.replace(tmp, last)
         plot_seg_curves(run)
     return run
-
-
-def _append_csv(path: Path, row: dict) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            w.writeheader()
-        w.writerow(row)
 
 
 def plot_seg_curves(run: Path) -> None:

@@ -34,7 +34,7 @@ import numpy as np
 import pytest
 
 from controller.records import RecordStore
-from sim.hil import SimulatedRig, hint_policy, score
+from sim.hil import SimulatedRig, hint_policy
 from sim.scenebank import load_or_sample
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -203,37 +203,13 @@ def test_nothing_recorded_is_lost(store):
 
 # ---------------------------------------------------------------------- the service process
 def _service_config(tmp: Path, rig: SimulatedRig, channel: str) -> Path:
-    from sim.policies import MODELS
+    from sim import MODELS
+    from sim.bench_hil import service_config
 
     e = rig.emu
-    text = f"""[arms.left]
-host = "127.0.0.1"
-command_port = {e.left.command_port}
-state_port = {e.left.state_port}
-[arms.right]
-host = "127.0.0.1"
-command_port = {e.right.command_port}
-state_port = {e.right.state_port}
-[camera]
-port = {rig.camera.port}
-[can]
-interface = "udp_multicast"
-channel = "{channel}"
-[models]
-policy = "{MODELS / 'policy-decoupled.onnx'}"
-[rates]
-realtime = false
-[safety]
-max_state_age_s = 0.2
-max_tracking_error_rad = 0.25
-[records]
-path = "{tmp / 'records.sqlite'}"
-[service]
-idle_s = 0.2
-"""
-    path = tmp / "harvester.toml"
-    path.write_text(text)
-    return path
+    ports = [e.left.command_port, e.left.state_port, e.right.command_port, e.right.state_port, rig.camera.port]
+    return service_config(tmp / "harvester.toml", ports, channel, MODELS / "policy-decoupled.onnx",
+                          tmp / "records.sqlite", idle_s=0.2)
 
 
 def test_sigkill_of_the_service_stops_the_arms_and_a_restart_needs_a_handshake(tmp_path, scenes):

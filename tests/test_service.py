@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -31,60 +30,23 @@ def policy_file(tmp_path_factory):
     return d / "policy.onnx"
 
 
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 @pytest.fixture(scope="module")
 def rig():
+    from sim.bench_hil import free_ports, start_rig
+
     p = free_ports(5)
     group = f"239.74.{p[0] % 250}.{p[1] % 250}"
-    proc = subprocess.Popen([sys.executable, "-m", "sim.rig", "--left", f"{p[0]},{p[1]}", "--right", f"{p[2]},{p[3]}",
-                             "--camera-port", str(p[4]), "--can-channel", group, "--scenes", "1000000:3"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    line = proc.stdout.readline()
-    info = json.loads(line)
+    proc, info = start_rig(p, group, (1_000_000, 3))
     yield {"ports": p, "group": group, "info": info}
     proc.terminate()
     proc.wait(timeout=20)
 
 
-def write_config(tmp: Path, rig: dict, policy: Path, **extra) -> Path:
-    p = rig["ports"]
-    text = f"""
-[arms.left]
-host = "127.0.0.1"
-command_port = {p[0]}
-state_port = {p[1]}
-[arms.right]
-host = "127.0.0.1"
-command_port = {p[2]}
-state_port = {p[3]}
-[camera]
-port = {p[4]}
-[can]
-interface = "udp_multicast"
-channel = "{rig['group']}"
-[models]
-policy = "{policy}"
-[rates]
-realtime = false
-[records]
-path = "{tmp / 'records.sqlite'}"
-[service]
-idle_s = 0.2
-"""
-    for k, v in extra.items():
-        text += f"{k}\n" if v is None else ""
-    path = tmp / "harvester.toml"
-    path.write_text(text)
-    return path
+def write_config(tmp: Path, rig: dict, policy: Path) -> Path:
+    from sim.bench_hil import service_config
+
+    return service_config(tmp / "harvester.toml", rig["ports"], rig["group"], policy, tmp / "records.sqlite",
+                          idle_s=0.2, hil_limits=False)
 
 
 def test_notify_order_watchdog_and_sigterm(tmp_path, rig, policy_file):
