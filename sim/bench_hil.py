@@ -9,6 +9,7 @@ the service writes its attempts to SQLite. Nothing here reaches into either proc
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -133,8 +134,9 @@ class ServiceRig:
 
 
 def _load(cores: int) -> list[subprocess.Popen]:
-    """CPU hogs beside the stack (one busy process per requested core)."""
-    code = "import time\nwhile True:\n    sum(i * i for i in range(10000))\n"
+    """CPU hogs beside the stack (one busy process per requested core); each stops by itself when
+    the benchmark process is gone, so an interrupted run leaves none behind."""
+    code = f"import os\nwhile os.getppid() == {os.getpid()}:\n    sum(i * i for i in range(10000))\n"
     return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(cores)]
 
 

@@ -93,13 +93,21 @@ def during_approach(rig, action, delay: float = 0.4) -> dict:
     return out
 
 
-def harvest_with(rig, store, scene, name, action=None, delay: float = 0.4):
-    rig.load(scene)
-    probe = during_approach(rig, action, delay) if action else None
-    att = rig.harvester.harvest(name)
-    if probe:
-        probe["thread"].join(timeout=10)
-    store.add({**att.__dict__})
+def harvest_with(rig, store, scene, name, action=None, delay: float = 0.4, tries: int = 2):
+    """One attempt with `action` injected mid-approach. On this loaded 2-core machine an approach
+    can end in a timing halt (stale state under CPU contention) before the fault is injected; such
+    an attempt is recorded and tried once more, so the test judges the fault under test."""
+    for _ in range(tries):
+        rig.load(scene)
+        probe = during_approach(rig, action, delay) if action else None
+        att = rig.harvester.harvest(name)
+        if probe:
+            probe["thread"].join(timeout=10)
+        store.add({**att.__dict__})
+        early = probe is not None and probe.get("state_at_fault") != "APPROACH"
+        if not (early and att.failure_cause in ("HALT_STALE_STATE", "HALT_OVERRUN")):
+            break
+        recover(rig)
     return att, probe
 
 
