@@ -2,8 +2,9 @@
 
 perceive → assign arms (paper rule) → approach with the policy → close the branch gripper
 (stabilise) → close the tomato gripper and detach (pick) → retreat → release → home.
-Every state has a time-out; every failure halts the arms, opens the grippers and retreats along
-the path the arms came (recovery), and the attempt records exactly one failure cause.
+Every state has a time-out; every failure halts the arms, opens the grippers and, after a short
+pause, retreats along the path the arms came (recovery; a protective stop is cleared first), and
+the attempt records exactly one failure cause. An attempt only starts with the arms at home.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from controller.kinematics import DualArmKinematics
 from controller.loop import RealtimeLoop
 from controller.observation import ObservationBuilder
 from controller.perception import Localizer, NoTarget, Target
+from controller.robot_model import DEFAULT_MODEL
 from controller.safety import Inputs, SafetyGuard, SafetyLimits, Status
 from controller.smoothing import Smoother
 from controller.task import DEFAULT_TASK, assign_arms, other_arm
@@ -35,10 +37,21 @@ STATES = ("PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE", "PICK", "RETREAT", "REL
 class HarvestConfig:
     timeouts: dict = field(default_factory=lambda: {"PERCEIVE": 5.0, "APPROACH": 14.0, "STABILIZE": 3.0,
                                                     "PICK": 5.0, "RETREAT": 6.0, "RELEASE": 3.0, "HOME": 20.0})
-    #: the approach ends when both TCPs stay this close to the perceived targets (tighter than the
-    #: task's 2 cm success radius, which is what the grippers' capture range is scored against)
-    stop_radius: float = 0.015
-    settle_cycles: int = 3  # cycles both TCPs must stay within the radius
+    #: the approach ends when the commanded pose puts both TCPs this close to the perceived targets:
+    #: the training environment's own termination (the policy never learned what to do past it)
+    stop_radius: float = DEFAULT_TASK.success_radius
+    #: then a short Jacobian close-in (the observation's IK hint, through the same guard) brings each
+    #: TCP to within this of its target: the 2 cm the policy stops at leaves no margin for the
+    #: perception error (docs/operations.md); at most `close_in_cycles` cycles
+    close_in_radius: float = 0.010
+    close_in_cycles: int = 15
+    #: then the arms come to rest at that pose; the measured joints must reach it within this (rad)
+    arrive_tol: float = math.radians(0.3)
+    #: arms farther than this from home (rad, any joint) are not where an attempt may start
+    home_tol: float = math.radians(2.0)
+    #: after a failure the arms stand still this long (s) before backing out: the plant stops
+    #: swinging, and the halt is never confused with the recovery motion
+    recover_pause_s: float = 0.5
     retreat_steps: int = 20  # recorded points walked back after the pick
     min_confidence: float = 0.2
     rate_hz: float = DEFAULT_TASK.rate_hz
@@ -81,6 +94,7 @@ class Harvester:
         self.segment = segment  # (rgb, depth) → class mask; None = use the mask the simulator sends
         self.cfg = config or HarvestConfig()
         self.kin = DualArmKinematics()
+        self.home = DEFAULT_MODEL.home_dual()  # rad, where every attempt starts and ends
         self.builder = ObservationBuilder(layout, self.kin)
         self.models = models or {}
         self.on_status = on_status or (lambda s: None)
@@ -140,14 +154,15 @@ class Harvester:
     # ------------------------------------------------------------------ the attempt
     def harvest(self, scene_id: str) -> Attempt:
         att = Attempt(scene_id=scene_id, models=self.models)
-        path: list[np.ndarray] = []
+        path: list[np.ndarray] = []  # commanded joints from home, filled as the approach streams them
         try:
             self.prepare()
+            self._check_home()
             target = self._perceive(att)
             t0 = self._enter("ASSIGN", att)
             att.tomato_arm = assign_arms(target.tomato_center, target.branch_point)
             self._leave("ASSIGN", t0, att)
-            path = self._approach(att, target)
+            self._approach(att, target, path)
             t0 = self._enter("STABILIZE", att)
             self._gripper(lambda: self.grippers.close_on_object("branch", timeout=self.cfg.timeouts["STABILIZE"]))
             self._leave("STABILIZE", t0, att)
@@ -207,7 +222,16 @@ class Harvester:
         self._leave("PERCEIVE", t0, att)
         return result
 
-    def _approach(self, att: Attempt, target: Target) -> list[np.ndarray]:
+    def _check_home(self) -> None:
+        """An attempt starts from home (the camera's view is clear, the recorded paths begin there)."""
+        q, _, _ = self._joints()
+        dev = float(np.abs(q - self.home).max())
+        if dev > self.cfg.home_tol:
+            raise AttemptFailed("PREPARE", f"arms {math.degrees(dev):.1f} deg from home: move them home first")
+
+    def _approach(self, att: Attempt, target: Target, path: list[np.ndarray]) -> None:
+        """Stream the policy until the commanded pose reaches the targets, then bring the arms to
+        rest there. `path` receives every commanded point (the way back), also when this fails."""
         t0 = self._enter("APPROACH", att)
         tomato_arm = att.tomato_arm
         targets = {tomato_arm: target.tomato_center, other_arm(tomato_arm): target.branch_point}
@@ -216,8 +240,8 @@ class Harvester:
         guard.seed(q0)
         smoother = Smoother(q0, period=1.0 / self.cfg.rate_hz)
         loop = RealtimeLoop(self.cfg.rate_hz)
-        path = [q0.copy()]
-        state = {"inside": 0, "status": None, "done": False}
+        path.append(q0.copy())
+        state = {"phase": "policy", "goal": None, "status": None, "done": False, "close_in": 0}
         max_cycles = int(self.cfg.timeouts["APPROACH"] * self.cfg.rate_hz)
 
         def cycle(timer) -> bool:
@@ -231,8 +255,13 @@ class Harvester:
                 obs = self.builder.build(q_obs, target.tomato_center, target.branch_point, tomato_arm)
             with timer.phase("infer"):
                 t_inf = time.monotonic()
-                a = np.asarray(self.policy(obs), dtype=float)
-                dq = self.builder.to_model_order(a, tomato_arm) * self.builder.task.dq_max
+                if state["phase"] == "policy":
+                    a = np.asarray(self.policy(obs), dtype=float)
+                    dq = self.builder.to_model_order(a, tomato_arm) * self.builder.task.dq_max
+                elif state["phase"] == "close-in":
+                    dq = self._close_in_step(q_obs, targets)
+                else:
+                    dq = np.zeros(12)  # arrived: hold the commanded pose while the arms come to rest
                 policy_age = time.monotonic() - t_inf
             with timer.phase("guard"):
                 x = Inputs(q_meas=q, dq=dq, state_age=age, perception_age=0.0, policy_age=policy_age,
@@ -258,11 +287,18 @@ class Harvester:
                 state["status"] = status
                 return not smoother.stopped  # stream the deceleration, then end
             self.healthy()
-            err = self._tcp_errors(q, targets)
-            err_cmd = self._tcp_errors(q_s, targets)  # where the arms come to rest if we stop now
-            inside = max(*err.values(), *err_cmd.values()) <= self.cfg.stop_radius
-            state["inside"] = state["inside"] + 1 if inside else 0
-            if state["inside"] >= self.cfg.settle_cycles:
+            if state["phase"] != "hold":
+                err_cmd = max(self._tcp_errors(q_target, targets).values())
+                if state["phase"] == "policy" and err_cmd <= self.cfg.stop_radius:
+                    # the training environment ends an episode when its (commanded) joints put both
+                    # TCPs within the success radius; the same rule here, on the guard's integrator
+                    state["phase"] = "close-in"
+                elif state["phase"] == "close-in":
+                    state["close_in"] += 1
+                if state["phase"] == "close-in" and (err_cmd <= self.cfg.close_in_radius
+                                                     or state["close_in"] >= self.cfg.close_in_cycles):
+                    state["phase"], state["goal"] = "hold", q_target.copy()
+            elif smoother.stopped and np.abs(q - state["goal"]).max() < self.cfg.arrive_tol:
                 state["done"] = True
                 return False
             return not self.stop_requested
@@ -274,6 +310,7 @@ class Harvester:
         loop.on_overrun = overrun
         stats = loop.run(cycle, max_cycles=max_cycles, realtime=self.cfg.realtime)
         att.approach_cycles = stats.cycles
+        att.phases["close_in_cycles"] = state["close_in"]
         att.loop = stats.report()
         att.phases.update({f"{k}_ms": v for k, v in loop.timer.stats().items()})
         att.timings["APPROACH"] = round(time.monotonic() - t0, 4)
@@ -283,17 +320,16 @@ class Harvester:
             raise AttemptFailed("APPROACH", "stop requested")
         if not state["done"]:
             raise AttemptFailed("APPROACH", "timeout")
-        self._settle(path[-1])
-        return path
 
-    def _settle(self, q_goal: np.ndarray, tol: float = math.radians(0.3), timeout: float = 1.0) -> None:
-        """Hold `q_goal` until the measured joints are there (the streams converge to it)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            q, _, _ = self._joints()
-            if np.abs(q - q_goal).max() < tol:
-                return
-            time.sleep(0.01)
+    def _close_in_step(self, q12: np.ndarray, targets: dict[str, np.ndarray]) -> np.ndarray:
+        """Joint deltas (rad, model order) of the IK hint for each arm still farther than the
+        close-in radius from its target; zero for an arm already there."""
+        dq = np.zeros(12)
+        for k, arm in enumerate(("left", "right")):
+            q6 = q12[6 * k: 6 * k + 6]
+            if np.linalg.norm(self.kin.tcp(arm, q6)[:3, 3] - targets[arm]) > self.cfg.close_in_radius:
+                dq[6 * k: 6 * k + 6] = self.builder.ik_hint(arm, q6, targets[arm]) * self.builder.task.dq_max
+        return dq
 
     def _follow(self, points: list[np.ndarray], state_name: str) -> None:
         """Stream recorded joint points back through the smoother at the loop rate."""
@@ -309,6 +345,8 @@ class Harvester:
             q, age, states = self._joints()
             if any(s.estop or s.protective_stop or not s.link_ok for s in states.values()):
                 raise AttemptFailed(state_name, "arm fault during motion")
+            if age > self.cfg.safety.max_state_age:
+                raise AttemptFailed(state_name, f"state {age * 1e3:.0f} ms old during motion")
             nxt = next(it, None)
             if nxt is None:
                 last["tail"] += 1
@@ -337,6 +375,8 @@ class Harvester:
                 self.grippers.open(g, timeout=1.5)
             except GripperError:
                 pass
+        if path:
+            time.sleep(self.cfg.recover_pause_s)
         try:
             states = self.arms.states()
             if path and any(s.protective_stop for s in states.values()) and not any(s.estop for s in states.values()):

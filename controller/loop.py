@@ -127,7 +127,11 @@ class RealtimeLoop:
             realtime: bool = False) -> LoopStats:
         applied = apply_realtime() if realtime else {}
         self.stats.rt = {k: v for k, v in applied.items() if not k.startswith("_")}
-        gc.collect()
+        # no collection of the old generation during the loop: a full collection holds the GIL for
+        # 20-40 ms in the service (and ~200 ms in a process that has run a torch export), stalling
+        # the drivers' feed and servo threads; the young generations only here, the rest frozen
+        # for the loop's duration (the service collects fully between attempts, arms at rest)
+        gc.collect(1)
         gc.freeze()
         was_enabled = gc.isenabled()
         gc.disable()

@@ -9,6 +9,7 @@ mode, exit 0. Exit status 2: bad config or model; 1: hardware not ready.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import sys
@@ -139,11 +140,14 @@ def main(argv: list[str] | None = None) -> int:
             att = harvester.harvest(f"attempt-{int(time.time())}-{n}")
             store.add({**att.__dict__})
             n += 1
-            log.info("attempt %d: %s%s", n, att.outcome, f" ({att.failure_state}: {att.failure_cause})"
-                     if att.failure_cause else "")
+            why = f" ({att.failure_state}: {att.failure_cause})" if att.failure_cause else ""
+            log.info("attempt %d: %s%s", n, att.outcome, why)
+            notify(f"STATUS=attempt {n}: {att.outcome}{why}")  # systemctl status says why
             if cfg["service"]["max_attempts"] and n >= cfg["service"]["max_attempts"]:
                 break
-            # a pause between attempts: the plant settles, the platform may move on
+            # a pause between attempts: the plant settles, the platform may move on; the full
+            # garbage collection happens here, with the arms at rest (controller/loop.py)
+            gc.collect()
             t_end = time.monotonic() + cfg["service"]["idle_s"]
             while time.monotonic() < t_end and not stop["flag"]:
                 wd.pet()

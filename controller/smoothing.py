@@ -13,6 +13,20 @@ import numpy as np
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Synchronization
 
 
+def scrub(inp: InputParameter, eps: float = 1e-9) -> None:
+    """Zero the round-off left in a state that has come to rest (|v|, |a| < `eps`): ruckig rejects
+    some of those inputs ("error in step 2") and would keep rejecting them every cycle."""
+    inp.current_velocity = [0.0 if abs(v) < eps else v for v in inp.current_velocity]
+    inp.current_acceleration = [0.0 if abs(a) < eps else a for a in inp.current_acceleration]
+
+
+def rest_at(inp: InputParameter, q) -> None:
+    """Restart a trajectory generator at rest at `q` (after an input ruckig refused)."""
+    inp.current_position = list(map(float, q))
+    inp.current_velocity = [0.0] * len(inp.current_velocity)
+    inp.current_acceleration = [0.0] * len(inp.current_acceleration)
+
+
 class Smoother:
     def __init__(self, q0: np.ndarray, period: float = 1 / 30, v_max: float = math.radians(45),
                  a_max: float = math.radians(300), j_max: float = math.radians(6000)) -> None:
@@ -44,13 +58,14 @@ class Smoother:
         return self._update()
 
     def _update(self) -> np.ndarray:
+        scrub(self.inp)
         try:
             res = self.otg.update(self.inp, self.out)
-        except Exception:  # ruckig rejects invalid input: hold where we are
-            self.errors += 1
-            return self.position.copy()
+        except Exception:  # ruckig rejects invalid input: hold where we are, at rest
+            res = None
         if res not in (Result.Working, Result.Finished):
             self.errors += 1
+            rest_at(self.inp, self.position)
             return self.position.copy()
         self.out.pass_to_input(self.inp)
         self.position = np.array(self.out.new_position)

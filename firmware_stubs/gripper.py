@@ -59,7 +59,7 @@ class GripperNode:
     def inject(self, fault: str) -> None:
         if fault == "clear":
             self.faults.clear()
-        elif fault in ("stall", "mute_heartbeat", "ignore_commands", "overtemp"):
+        elif fault in ("stall", "mute_heartbeat", "ignore_commands", "overtemp", "drop_next_command"):
             self.faults.add(fault)
         else:
             raise ValueError(f"unknown gripper fault {fault!r}")
@@ -75,6 +75,9 @@ class GripperNode:
                 continue
             if "ignore_commands" in self.faults:
                 continue
+            if "drop_next_command" in self.faults:  # one frame lost on the bus
+                self.faults.discard("drop_next_command")
+                continue
             try:
                 sig = self.m_cmd.decode(bytes(msg.data), decode_choices=True)
             except Exception:
@@ -83,6 +86,8 @@ class GripperNode:
 
     def _command(self, cmd: str, force_pct: int, seq: int) -> None:
         with self._lock:
+            if seq == self.seq and self.commands and self.commands[-1] == cmd:
+                return  # the client repeated a frame it saw no echo of: already done, echoed again
             self.commands.append(cmd)
             self.seq = seq
             if cmd == "RESET":

@@ -139,7 +139,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     noise = float(args.target_noise_mm)
     if not (math.isfinite(noise) and noise >= 0):
         raise CliError(f"--target-noise-mm must be a non-negative number, got {args.target_noise_mm}")
-    res = evaluate(policy, seeds, layout=layout, target_noise=noise / 1000.0, progress=True)
+    ci = None
+    if args.close_in_mm is not None:
+        ci = float(args.close_in_mm)
+        if not (math.isfinite(ci) and ci > 0):
+            raise CliError(f"--close-in-mm must be a positive number, got {args.close_in_mm}")
+    res = evaluate(policy, seeds, layout=layout, target_noise=noise / 1000.0, progress=True,
+                   close_in_radius=None if ci is None else ci / 1000.0)
     res["policy"] = label
     _write_json(res, args.json)
     return 0
@@ -304,7 +310,9 @@ def _bench_hil(args: argparse.Namespace) -> int:
     try:
         OnnxPolicy(policy)  # refuse a bad model before starting processes
         if args.what == "hil":
-            seeds = parse_seeds(args.seeds or "1000000:20")
+            if args.seeds and args.episodes:
+                raise ValueError("give --seeds or --episodes, not both")
+            seeds = parse_seeds(args.seeds or f"1000000:{args.episodes or 20}")
             res = bench_hil(seeds, Path(args.out), policy, seg)
         else:
             minutes = float(args.minutes)
@@ -419,6 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", default="1000000:500", help="START:COUNT (START >= 1,000,000)")
     s.add_argument("--json", help="write the metrics here too")
     s.add_argument("--target-noise-mm", default="0", type=float)
+    s.add_argument("--close-in-mm", type=float, help="after each success, run the controller's close-in to this radius and report contacts")
     s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("compare", help="decoupled vs MLP policy vs RRT-Connect on the same scenes (JSON, Markdown, PNG)")
@@ -456,6 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mask-source", choices=["segmenter", "truth"], default="segmenter",
                    help="perception/hil/soak: masks from the segmenter, or the simulator's (isolates the geometry)")
     s.add_argument("--policy", help="hil/soak: ONNX policy (default models/policy-decoupled.onnx)")
+    s.add_argument("--episodes", help="hil: scenes 1000000 onwards (default 20); or give --seeds")
     s.add_argument("--minutes", default="30", help="soak: duration")
     s.add_argument("--out", default="out/bench", help="hil/soak: working folder (records, logs, plots)")
     s.set_defaults(func=cmd_bench)

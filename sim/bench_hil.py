@@ -183,6 +183,7 @@ def run_hil_condition(workdir: Path, seeds: list[int], policy: Path, segmenter: 
     scenes = sr.finished()[: len(seeds)]
     (workdir / "scenes.jsonl").write_text("".join(json.dumps(x) + "\n" for x in sr.finished()))
     out = {"episodes": len(scenes), "cpu_load_processes": load,
+           "failed_scenes": [s["scene"] for s in scenes if not s["picked"]],
            "success_rate": sum(s["picked"] for s in scenes) / len(scenes),
            "scenes_timed_out": sum(s["timed_out"] for s in scenes),
            "scene_s": {"median": float(np.median([s["s"] for s in scenes]))}, "wall_s": time.monotonic() - t0}
@@ -199,6 +200,7 @@ def bench_hil(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | N
                     "segmenter": str(segmenter) if segmenter else "simulator mask", "conditions": {}}
     ev = evaluate(OnnxPolicy(policy), seeds, progress=True)
     report["eval_success_rate"] = ev["success_rate"]
+    report["eval_failed_scenes"] = ev["failed_seeds"]
     for load in loads:
         res = run_hil_condition(out_dir / f"load{load}", seeds, policy, segmenter, load)
         res["difference_from_eval_points"] = 100 * (res["success_rate"] - ev["success_rate"])

@@ -8,6 +8,7 @@ from typing import Callable
 
 import numpy as np
 
+from controller.task import other_arm
 from harvest.seeds import parse_seeds  # noqa: F401  (re-exported)
 from sim.env import DualArmHarvestEnv, EnvConfig
 
@@ -22,9 +23,36 @@ def _pct(v: list[float]) -> dict:
             "mean": float(a.mean())}
 
 
+def close_in(env: DualArmHarvestEnv, radius: float, max_steps: int = 15) -> dict:
+    """After the policy's success: the controller's Jacobian close-in (controller.harvester), i.e.
+    the IK hint for each arm still farther than `radius` (m) from its observed target, until both
+    are inside or `max_steps`; reports whether it touched anything and where the TCPs ended."""
+    b = env.obs_builder
+    roles = {"tomato": env.tomato_arm, "branch": other_arm(env.tomato_arm)}
+    seen = {r: env.true_targets[r] + env._target_offset[r] for r in roles}
+    info, steps = {}, 0
+    while steps < max_steps:
+        a, inside = np.zeros(12), True
+        for k, (role, arm) in enumerate(roles.items()):
+            q6 = env.q[:6] if arm == "left" else env.q[6:]
+            if np.linalg.norm(b.kin.tcp(arm, q6)[:3, 3] - seen[role]) > radius:
+                a[6 * k: 6 * k + 6] = b.ik_hint(arm, q6, seen[role])
+                inside = False
+        if inside:
+            break
+        _, _, _, _, info = env.step(a)
+        steps += 1
+        if info["collision"]:
+            break
+    m = env._measure(env.q)
+    return {"steps": steps, "contact": bool(info.get("collision", False)), "contacts": info.get("contacts", []),
+            "final_error_mm": {"tomato_arm": 1000 * m["dist_tomato"], "branch_arm": 1000 * m["dist_branch"]}}
+
+
 def run_episode(env: DualArmHarvestEnv, policy: Policy, seed: int, target_noise: float = 0.0,
-                timer: list | None = None) -> dict:
-    """One episode on scene `seed`; returns its per-episode record."""
+                timer: list | None = None, close_in_radius: float | None = None) -> dict:
+    """One episode on scene `seed`; returns its per-episode record (with the controller's close-in
+    after a success when `close_in_radius` (m) is given)."""
     obs, info = env.reset(seed=seed, options={"scene_seed": seed, "target_noise": target_noise})
     done, steps, infer = False, 0, 0.0
     while not done:
@@ -55,6 +83,7 @@ def run_episode(env: DualArmHarvestEnv, policy: Policy, seed: int, target_noise:
         "joint_path_rad": q_path,
         "inference_s": infer,
         "tomato_arm": info["tomato_arm"],
+        "close_in": close_in(env, close_in_radius) if close_in_radius and info["is_success"] else None,
     }
 
 
@@ -80,11 +109,23 @@ def summarise(records: list[dict], wall_s: float) -> dict:
         "inference_ms_per_episode": _pct([1000 * r["inference_s"] for r in records]),
         "wall_s": wall_s,
         "failed_seeds": [r["seed"] for r in records if not r["success"]][:50],
+        **_close_in_summary(records),
     }
 
 
+def _close_in_summary(records: list[dict]) -> dict:
+    ci = [(r["seed"], r["close_in"]) for r in records if r.get("close_in")]
+    if not ci:
+        return {}
+    return {"close_in": {
+        "after_successes": len(ci), "contacts": sum(c["contact"] for _, c in ci),
+        "contact_seeds": [s for s, c in ci if c["contact"]], "steps": _pct([c["steps"] for _, c in ci]),
+        "final_error_mm": {k: _pct([c["final_error_mm"][k] for _, c in ci]) for k in ("tomato_arm", "branch_arm")}}}
+
+
 def evaluate(policy: Policy, seeds: list[int], layout: str = "relative", target_noise: float = 0.0,
-             env: DualArmHarvestEnv | None = None, progress: bool = False) -> dict:
+             env: DualArmHarvestEnv | None = None, progress: bool = False,
+             close_in_radius: float | None = None) -> dict:
     """Run `policy` deterministically on every seed (ideal simulator + optional target noise)."""
     own = env is None
     if env is None:
@@ -97,7 +138,7 @@ def evaluate(policy: Policy, seeds: list[int], layout: str = "relative", target_
         from tqdm import tqdm
 
         it = tqdm(seeds, desc="eval", unit="scene")
-    records = [run_episode(env, policy, s, target_noise) for s in it]
+    records = [run_episode(env, policy, s, target_noise, close_in_radius=close_in_radius) for s in it]
     out = summarise(records, time.perf_counter() - t0)
     out["target_noise_mm"] = 1000 * target_noise
     out["seeds"] = f"{seeds[0]}:{len(seeds)}"

@@ -88,6 +88,19 @@ def test_ignored_command_times_out(rig):
         client.execute("branch", "CLOSE", {"HOLDING"}, timeout=0.3)
 
 
+def test_a_lost_command_frame_is_sent_again_and_run_once(rig):
+    client, nodes = rig
+    nodes["branch"].object_width = 0.01
+    nodes["branch"].inject("drop_next_command")
+    assert client.close_on_object("branch").state == "HOLDING"
+    assert client.resent >= 1
+    assert nodes["branch"].commands.count("CLOSE") == 1
+    seq = client.send("branch", "OPEN")  # a repeat of a frame that did arrive runs once
+    client.send("branch", "OPEN", seq=seq)
+    time.sleep(0.15)
+    assert nodes["branch"].commands.count("OPEN") == 1
+
+
 def test_garbage_frames_are_counted_not_fatal(rig):
     client, nodes = rig
     other = open_bus(BusConfig(channel=client.channel))

@@ -72,6 +72,18 @@ def test_ik_demonstration_succeeds(env):
         assert r > 0  # the terminal bonus
 
 
+def test_close_in_after_a_success_reaches_its_radius(env):
+    from sim.evaluate import run_episode
+    from sim.hil import hint_policy
+
+    rec = run_episode(env, hint_policy(), 1_000_000, close_in_radius=0.008)
+    assert rec["success"] and rec["close_in"] is not None
+    ci = rec["close_in"]
+    assert not ci["contact"] and ci["steps"] <= 15
+    assert max(ci["final_error_mm"].values()) <= 8.0 + 1e-6
+    assert run_episode(env, hint_policy(), 1_000_000)["close_in"] is None  # only when asked
+
+
 def test_action_is_bounded_by_dq_max(env):
     env.reset(options={"scene_seed": 1_000_003})
     q0 = env.q.copy()

@@ -8,7 +8,8 @@ bound after the fault, and every attempt recorded before it is still in the SQLi
 | JAKA command link drop        | APPROACH fails: HALT_LINK_LOST / HALT_STALE_STATE    | 0.5 s (emulator)  |
 | state feed freeze             | APPROACH fails: HALT_STALE_STATE                     | 1.0 s             |
 | command replies delayed 0.3 s | harvest completes or fails with a named cause        | 1.0 s after end   |
-| protective stop               | APPROACH fails: HALT_PROTECTIVE_STOP                 | 0.6 s (other arm's smooth halt) |
+| protective stop               | APPROACH fails: HALT_PROTECTIVE_STOP; after 0.5 s the stop is cleared and the arms back out home | 0.6 s (other arm's smooth halt) |
+| arms away from home at start  | PREPARE fails: "… deg from home"; nothing perceived   | no motion         |
 | e-stop                        | tests/test_hil.py (HALT_ESTOP, reset needed)         |                   |
 | gripper stall                 | tests/test_hil.py (PICK fails: STALL)                |                   |
 | missing CAN heartbeat         | fails before the pick, cause names the gripper       | arms back home    |
@@ -34,6 +35,7 @@ import numpy as np
 import pytest
 
 from controller.records import RecordStore
+from controller.robot_model import DEFAULT_MODEL
 from sim.hil import SimulatedRig, hint_policy
 from sim.scenebank import load_or_sample
 
@@ -155,6 +157,25 @@ def test_protective_stop(rig, store, scenes):
     att, probe = harvest_with(rig, store, scenes[3], "pstop", lambda: rig.emu.right.inject("protective_stop"))
     assert att.failure_state == "APPROACH" and att.failure_cause == "HALT_PROTECTIVE_STOP", att
     assert probe["stop_s"] <= 0.6
+    # recovery: after its pause it cleared the stop, made a fresh handshake and backed out home
+    assert np.abs(rig.emu.shared.q - DEFAULT_MODEL.home_dual()).max() < np.radians(1.0)
+    assert not rig.emu.right.protective
+
+
+def test_an_attempt_away_from_home_does_not_start(rig, store, scenes):
+    """Arms left off home (say a recovery that could not finish) must not perceive or move: the
+    camera's view and the recorded way back both assume home."""
+    rig.load(scenes[0])
+    q_off = DEFAULT_MODEL.home_dual()
+    q_off[1] += np.radians(10.0)
+    rig.emu.left.teleport(q_off[:6])
+    time.sleep(0.1)
+    att = rig.harvester.harvest("off-home")
+    store.add({**att.__dict__})
+    assert att.failure_state == "PREPARE" and "from home" in att.failure_cause, att
+    assert "PERCEIVE" not in att.timings
+    assert np.abs(rig.emu.shared.q[:6] - q_off[:6]).max() < 1e-6, "no motion"
+    rig.load(scenes[0])
 
 
 def test_missing_heartbeat(rig, store, scenes):

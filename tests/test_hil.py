@@ -5,7 +5,10 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
+
+from controller.robot_model import DEFAULT_MODEL
 
 from sim.hil import SimulatedRig, hint_policy, score
 from sim.scenebank import load_or_sample
@@ -43,6 +46,15 @@ def test_a_full_harvest(rig, scenes):
     assert att.tomato_arm == scenes[0].tomato_arm
     assert att.loop["missed_cycles"] == 0 and att.statuses.get("OK", 0) > 30
     assert {"read_ms", "observe_ms", "infer_ms", "guard_ms", "smooth_ms", "write_ms"} <= set(att.phases)
+    # the approach ended at rest with both TCPs inside the close-in radius of their targets
+    from controller.kinematics import DualArmKinematics
+
+    q_end, kin = np.array(att.trace[-1]), DualArmKinematics()
+    tcp = {a: kin.tcp(a, q_end[6 * k: 6 * k + 6])[:3, 3] for k, a in enumerate(("left", "right"))}
+    branch_arm = "left" if att.tomato_arm == "right" else "right"
+    limit = rig.harvester.cfg.close_in_radius + 0.002  # + the last cycle's tracking lag
+    assert np.linalg.norm(tcp[att.tomato_arm] - att.target["tomato_center"]) <= limit
+    assert np.linalg.norm(tcp[branch_arm] - att.target["branch_point"]) <= limit
 
 
 def test_gripper_stall_fails_with_its_cause_and_recovers(rig, scenes):
@@ -83,7 +95,7 @@ def test_a_hung_loop_stops_petting_the_watchdog(rig, scenes):
 
     pets = []
     good_policy = rig.harvester.policy
-    rig.harvester.healthy = lambda: pets.append(time.monotonic())
+    rig.harvester.healthy = lambda: pets.append(rig.harvester.state)
 
     def hung(obs):
         time.sleep(0.5)  # 15 periods per cycle: the loop is stuck
@@ -98,4 +110,6 @@ def test_a_hung_loop_stops_petting_the_watchdog(rig, scenes):
         rig.harvester.healthy = lambda: None
     assert att.failure_state == "APPROACH" and att.failure_cause in ("HALT_STALE_POLICY", "HALT_OVERRUN")
     assert att.loop["missed_cycles"] >= 3
-    assert len([t for t in pets]) <= 1, "no watchdog pets from a loop that misses its deadlines"
+    assert pets.count("APPROACH") <= 1, "no watchdog pets from a loop that misses its deadlines"
+    # the recovery afterwards streams healthy cycles back home, and those may pet it
+    assert np.abs(rig.emu.shared.q - DEFAULT_MODEL.home_dual()).max() < np.radians(1.0), "recovered to home"

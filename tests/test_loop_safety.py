@@ -116,6 +116,31 @@ def test_smoother_lag_is_a_few_cycles():
     assert n <= 6
 
 
+def test_round_off_at_rest_does_not_wedge_ruckig():
+    """The state a servo stream logged in `bench hil`: at the target, with 1e-17 velocities and a
+    -5e-15 acceleration left over. ruckig refuses that input; it must be scrubbed, and a refused
+    input must never be fed again (the stream held for 179 cycles before the fix)."""
+    from ruckig import InputParameter, OutputParameter, Result, Ruckig
+
+    from controller.smoothing import scrub
+
+    q = [-0.06917633456213612, 1.544991848500131, -1.782273051056343, 0.9508723421958465,
+         -2.253810103865192, 0.3147733653944821]
+    inp, out = InputParameter(6), OutputParameter(6)
+    inp.current_position = q
+    inp.current_velocity = [0, 2.8e-17, 1.4e-17, 1.1e-16, 2.8e-17, -2.8e-17]
+    inp.current_acceleration = [0, 0, 0, -5.329070518200751e-15, 0, 0]
+    inp.target_position = [q[0] - 1e-17, q[1], q[2] - 1e-15, q[3], q[4], q[5]]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [1.57] * 6, [6.28] * 6, [125.7] * 6
+    scrub(inp)
+    assert Ruckig(6, 0.008).update(inp, out) in (Result.Working, Result.Finished)
+    sm = Smoother(np.array(q))
+    sm.inp.current_velocity = [float("nan")] * 6  # a refused input: held at rest, then fine again
+    held = sm.step(np.array(q) + 0.01)
+    assert np.allclose(held, q) and sm.errors == 1
+    assert np.abs(sm.step(np.array(q) + 0.01) - q).max() > 0 and sm.errors == 1
+
+
 class FakeClock:
     def __init__(self):
         self.t = 100.0
@@ -152,3 +177,26 @@ def test_loop_real_clock_has_small_lateness():
     r = stats.report()
     assert r["cycles"] == 30 and r["wake_lateness_ms"]["p50"] < 5.0
     assert "sched_fifo" in r["realtime"]
+
+
+def test_the_loop_never_runs_a_full_collection():
+    """Old-generation garbage survives a loop (a full collection stalls every thread: the drivers'
+    feed and servo streams included) and goes at the next full collection outside it."""
+    import gc
+    import weakref
+
+    class Node:
+        pass
+
+    gc.collect()
+    a, b = Node(), Node()
+    a.other, b.other = b, a  # a cycle: only the collector frees it
+    gc.collect()  # ... now in the oldest generation
+    alive = weakref.ref(a)
+    del a, b
+    was = gc.isenabled()
+    RealtimeLoop(200.0).run(lambda t: None, max_cycles=5)
+    assert alive() is not None, "the loop ran a full collection"
+    assert gc.isenabled() == was and not gc.get_freeze_count()
+    gc.collect()
+    assert alive() is None

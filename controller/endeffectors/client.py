@@ -40,6 +40,8 @@ class GripperState:
 class EndEffectorClient:
     """Both grippers on one bus."""
 
+    RESEND_S = 0.3  # s without an echo before a command frame is repeated
+
     def __init__(self, bus_config: BusConfig | None = None, bus: can.BusABC | None = None,
                  heartbeat_timeout: float = 0.35) -> None:
         self.codec = Codec()
@@ -49,6 +51,7 @@ class EndEffectorClient:
         self.grippers = {"branch": GripperState(), "tomato": GripperState()}
         self._lock = threading.Condition()
         self._seq = 0
+        self.resent = 0  # command frames sent again for want of an echo
         self.bad_frames = 0
         self.notifier = can.Notifier(self.bus, [self], timeout=0.05)
 
@@ -106,10 +109,12 @@ class EndEffectorClient:
         raise GripperError(f"no heartbeat from the {' and '.join(lost)} gripper")
 
     # ------------------------------------------------------------------ commands
-    def send(self, node: str, command: str, force_pct: int = 50) -> int:
-        with self._lock:
-            self._seq = (self._seq + 1) % 256
-            seq = self._seq
+    def send(self, node: str, command: str, force_pct: int = 50, seq: int | None = None) -> int:
+        """One command frame; `seq` repeats an earlier frame (the node runs a repeated seq once)."""
+        if seq is None:
+            with self._lock:
+                self._seq = (self._seq + 1) % 256
+                seq = self._seq
         msg = self.codec.encode(node, "CMD", Command=command, ForcePct=int(force_pct), Seq=seq)
         try:
             self.bus.send(msg, timeout=0.1)
@@ -118,14 +123,21 @@ class EndEffectorClient:
         return seq
 
     def execute(self, node: str, command: str, done: set[str], timeout: float, force_pct: int = 50) -> GripperState:
-        """Send `command` and wait until the gripper reports one of `done` for it; GripperError otherwise."""
+        """Send `command` and wait until the gripper reports one of `done` for it; GripperError otherwise.
+        A frame the node has not echoed within `RESEND_S` is sent again with the same seq (a frame
+        lost on the bus must not fail the attempt; the node runs a repeated seq only once)."""
         if not self.alive(node):
             raise GripperError(f"{node} gripper: node lost (no heartbeat for {self.heartbeat_timeout:.2f} s)")
         seq = self.send(node, command, force_pct)
-        deadline = time.monotonic() + timeout
+        t_sent = time.monotonic()
+        deadline = t_sent + timeout
         with self._lock:
             while True:
                 g = self.grippers[node]
+                if g.seq_echo != seq and time.monotonic() - t_sent >= self.RESEND_S:
+                    self.send(node, command, force_pct, seq=seq)
+                    self.resent += 1
+                    t_sent = time.monotonic()
                 if g.seq_echo == seq and g.state in done:
                     return self.state(node)
                 if g.seq_echo == seq and g.state == "FAULT":

@@ -22,6 +22,7 @@ from ruckig import InputParameter, OutputParameter, Result, Ruckig
 from controller.drivers import ArmDriver, ArmState, DriverError
 from controller.jaka import wire
 from controller.robot_model import DEFAULT_MODEL
+from controller.smoothing import rest_at, scrub
 
 log = logging.getLogger("controller.jaka")
 
@@ -320,16 +321,18 @@ class JakaTcpDriver(ArmDriver):
             with self._target_lock:
                 target = self._target.copy()
             inp.target_position = target.tolist()
+            scrub(inp)
             try:
                 res = otg.update(inp, out)
-            except Exception as exc:  # ruckig raises on invalid input: hold
-                log.error("%s: ruckig failed (%s); holding", self.name, exc)
+            except Exception as exc:  # ruckig raises on invalid input: hold, at rest
+                log.error("%s: ruckig failed (%s); holding", self.name, str(exc).splitlines()[1:2])
                 res = None
             if res in (Result.Working, Result.Finished):
                 q = np.array(out.new_position)
                 out.pass_to_input(inp)
             else:
                 q = last
+                rest_at(inp, last)
             step = np.clip(q - last, -self.step_max, self.step_max)  # final guard on the 180°/s limit
             q = last + step
             sock = self._cmd_sock
