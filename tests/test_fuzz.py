@@ -40,6 +40,16 @@ def test_feed_parser_accepts_or_raises_valueerror(frame):
 
 
 @settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(["errorCode", "errorMsg", "cmdName", "x"]), json_values, max_size=4))
+def test_command_reply_checks_never_crash(reply):
+    ok, code = wire.is_success(reply), wire.error_code(reply)
+    assert isinstance(ok, bool) and isinstance(code, str)
+    if ok:  # only the two spellings of zero the protocol uses; a bool or float is malformed
+        assert reply["errorCode"] == "0" or (type(reply["errorCode"]) is int and reply["errorCode"] == 0)
+    assert not wire.is_success({"errorCode": False}) and not wire.is_success({"errorCode": 0.0})
+
+
+@settings(max_examples=300, deadline=None)
 @given(st.integers(0, 0x7FF), st.binary(max_size=8))
 def test_can_decode_never_crashes(arb_id, data):
     c = Codec()

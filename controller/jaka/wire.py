@@ -109,7 +109,7 @@ def encode_command(cmd: str, **fields) -> bytes:
 def is_success(reply: dict) -> bool:
     """`errorCode` "0" or 0 means accepted (1.5.x sends strings, V3 notes allow numbers)."""
     code = reply.get("errorCode")
-    return code in ("0", 0)
+    return code == "0" or (type(code) is int and code == 0)  # not False, 0.0 or "0.0": malformed
 
 
 def error_code(reply: dict) -> str:
