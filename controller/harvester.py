@@ -99,6 +99,8 @@ class Harvester:
         self.models = models or {}
         self.on_status = on_status or (lambda s: None)
         self.healthy = healthy or (lambda: None)
+        if hasattr(grippers, "on_wait"):  # gripper waits are progress too (bounded by their time-outs)
+            grippers.on_wait = lambda: self.healthy()
         self.state = "IDLE"
         self.stop_requested = False
 
@@ -133,6 +135,7 @@ class Harvester:
         cleared first; a lost link is reconnected.
         """
         for name, d in self.arms.arms.items():
+            self.healthy()
             s = d.state()
             if s.estop:
                 raise AttemptFailed("PREPARE", f"{name} arm in e-stop: operator reset needed")
@@ -201,6 +204,7 @@ class Harvester:
             frame = self.camera.get_frame()
         except Exception as exc:  # CameraError and socket errors
             raise AttemptFailed("PERCEIVE", f"camera: {exc}") from None
+        self.healthy()
         if self.segment is not None:
             ts = time.perf_counter()
             mask = self.segment(frame.rgb, frame.depth_mm)
@@ -209,6 +213,7 @@ class Harvester:
             mask = frame.mask
         else:
             raise AttemptFailed("PERCEIVE", "no segmenter configured and the camera sends no mask")
+        self.healthy()
         tg = time.perf_counter()
         result = self.localizer_factory(frame.intrinsics, frame.cam_to_robot).locate(frame.depth_mm, mask)
         att.phases["geometry_ms"] = 1000 * (time.perf_counter() - tg)
@@ -376,7 +381,10 @@ class Harvester:
             except GripperError:
                 pass
         if path:
-            time.sleep(self.cfg.recover_pause_s)
+            t_end = time.monotonic() + self.cfg.recover_pause_s
+            while time.monotonic() < t_end:
+                self.healthy()
+                time.sleep(0.05)
         try:
             states = self.arms.states()
             if path and any(s.protective_stop for s in states.values()) and not any(s.estop for s in states.values()):

@@ -42,15 +42,17 @@ def rig():
     proc.wait(timeout=20)
 
 
-def write_config(tmp: Path, rig: dict, policy: Path) -> Path:
+def write_config(tmp: Path, rig: dict, policy: Path, hil_limits: bool = False) -> Path:
     from sim.bench_hil import service_config
 
     return service_config(tmp / "harvester.toml", rig["ports"], rig["group"], policy, tmp / "records.sqlite",
-                          idle_s=0.2, hil_limits=False)
+                          idle_s=0.2, hil_limits=hil_limits)
 
 
-def test_notify_order_watchdog_and_sigterm(tmp_path, rig, policy_file):
-    cfg = write_config(tmp_path, rig, policy_file)
+def test_notify_order_watchdog_and_sigterm(tmp_path, rig):
+    """Through a whole harvest (the shipped policy): READY before the first pet, pets never
+    further apart than the watchdog interval (systemd would kill the service), STOPPING on SIGTERM."""
+    cfg = write_config(tmp_path, rig, ROOT / "models" / "policy-decoupled.onnx", hil_limits=True)
     sock_path = str(tmp_path / "notify.sock")
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     srv.bind(sock_path)
@@ -70,10 +72,11 @@ def test_notify_order_watchdog_and_sigterm(tmp_path, rig, policy_file):
             pass
         if proc.poll() is not None:
             break
-        pets = [m for _, m in got if "WATCHDOG=1" in m]
-        if not sent_term and len(pets) >= 3:
+        if not sent_term and any("STATUS=attempt 1: success" in m for _, m in got):
             proc.send_signal(signal.SIGTERM)
             sent_term = True
+    if proc.poll() is None and not sent_term:
+        proc.send_signal(signal.SIGTERM)  # no harvest in time: stop it anyway, the asserts say why
     out = proc.communicate(timeout=30)[0]
     srv.close()
     msgs = [m for _, m in got]
@@ -82,6 +85,10 @@ def test_notify_order_watchdog_and_sigterm(tmp_path, rig, policy_file):
     first_pet = next(i for i, m in enumerate(msgs) if "WATCHDOG=1" in m)
     stopping = next(i for i, m in enumerate(msgs) if "STOPPING=1" in m)
     assert ready < first_pet < stopping
+    assert sent_term, "no harvested attempt within 90 s"
+    pets = [t for t, m in got if "WATCHDOG=1" in m]
+    gap = max(b - a for a, b in zip(pets, pets[1:]))
+    assert gap < 1.0, f"{gap:.2f} s without a watchdog pet (WATCHDOG_USEC = 1 s)"
     assert any(m.startswith("STATUS=") for m in msgs)
     assert "ready: policy" in out and "Traceback" not in out
     # the harvest attempts were recorded

@@ -11,6 +11,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import can
 
@@ -52,6 +53,9 @@ class EndEffectorClient:
         self._lock = threading.Condition()
         self._seq = 0
         self.resent = 0  # command frames sent again for want of an echo
+        #: called every ≤ 50 ms while a command waits for its gripper (the service pets its
+        #: watchdog there: the wait is progress, bounded by the command's own time-out)
+        self.on_wait: Callable[[], None] | None = None
         self.bad_frames = 0
         self.notifier = can.Notifier(self.bus, [self], timeout=0.05)
 
@@ -147,6 +151,8 @@ class EndEffectorClient:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise GripperError(f"{node} gripper: {command} not done within {timeout:.1f} s (state {g.state})")
+                if self.on_wait is not None:
+                    self.on_wait()
                 self._lock.wait(min(left, 0.05))
 
     def close_on_object(self, node: str, timeout: float = 2.0, force_pct: int = 40) -> GripperState:
