@@ -348,6 +348,8 @@ class Harvester:
 
         def cycle(timer) -> bool:
             q, age, states = self._joints()
+            if self.stop_requested:
+                raise AttemptFailed(state_name, "stop requested")
             if any(s.estop or s.protective_stop or not s.link_ok for s in states.values()):
                 raise AttemptFailed(state_name, "arm fault during motion")
             if age > self.cfg.safety.max_state_age:
@@ -375,6 +377,8 @@ class Harvester:
             self.arms.stop()
         except DriverError:
             pass
+        if self.stop_requested:
+            return  # the service is stopping: everything halts where it is (no more motion)
         for g in ("tomato", "branch"):
             try:
                 self.grippers.open(g, timeout=1.5)

@@ -34,7 +34,7 @@ class Watchdog:
         if self.interval is None:
             return
         now = time.monotonic()
-        if now - self._last >= self.interval / 2:
+        if now - self._last >= self.interval / 4:  # systemd asks for half; a quarter leaves margin
             notify("WATCHDOG=1")
             self._last = now
 
@@ -60,6 +60,8 @@ def build(cfg: dict):
 
         segment = OnnxSegmenter(cfg["models"]["segmenter"])
         models.update(segmenter=cfg["models"]["segmenter"], segmenter_sha256=segment.card.get("sha256"))
+    import open3d  # noqa: F401  (perception's point-cloud library: ~0.6 s to import on first use, so now)
+
     backend = load_backend(cfg["arms"]["backend"])
     arms = DualArmDriver(*(backend(host=cfg["arms"][a]["host"], command_port=cfg["arms"][a]["command_port"],
                                    state_port=cfg["arms"][a]["state_port"], name=a,
@@ -88,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_term(signum, frame):
         stop["flag"] = True
+        if stop.get("harvester") is not None:
+            stop["harvester"].stop_requested = True  # the running attempt halts at its next cycle
         log.info("signal %d: stopping", signum)
 
     signal.signal(signal.SIGTERM, on_term)
@@ -131,12 +135,13 @@ def main(argv: list[str] | None = None) -> int:
     harvester = Harvester(arms, grippers, camera, policy, Localizer, segment=segment, layout=policy.layout, config=hc,
                           models=models, on_status=lambda st: notify(f"STATUS={st}"), healthy=wd.pet)
     store = RecordStore(cfg["records"]["path"])
+    stop["harvester"] = harvester
     notify("READY=1", "STATUS=ready")
     log.info("ready: policy %s, arms %s / %s", models["policy"], cfg["arms"]["left"]["host"], cfg["arms"]["right"]["host"])
     n = 0
     try:
         while not stop["flag"]:
-            harvester.stop_requested = False
+            harvester.stop_requested = stop["flag"]
             att = harvester.harvest(f"attempt-{int(time.time())}-{n}")
             store.add({**att.__dict__})
             n += 1

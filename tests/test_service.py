@@ -72,12 +72,14 @@ def test_notify_order_watchdog_and_sigterm(tmp_path, rig):
             pass
         if proc.poll() is not None:
             break
-        if not sent_term and any("STATUS=attempt 1: success" in m for _, m in got):
-            proc.send_signal(signal.SIGTERM)
-            sent_term = True
+        if not sent_term and any("STATUS=attempt 1: success" in m for _, m in got) and \
+                any("STATUS=APPROACH" in m for _, m in got[-3:]):
+            proc.send_signal(signal.SIGTERM)  # mid-approach of the second attempt
+            sent_term, t_term = True, time.monotonic()
     if proc.poll() is None and not sent_term:
         proc.send_signal(signal.SIGTERM)  # no harvest in time: stop it anyway, the asserts say why
     out = proc.communicate(timeout=30)[0]
+    t_exit = time.monotonic()
     srv.close()
     msgs = [m for _, m in got]
     assert proc.returncode == 0, out[-3000:]
@@ -89,6 +91,8 @@ def test_notify_order_watchdog_and_sigterm(tmp_path, rig):
     pets = [t for t, m in got if "WATCHDOG=1" in m]
     gap = max(b - a for a, b in zip(pets, pets[1:]))
     assert gap < 1.0, f"{gap:.2f} s without a watchdog pet (WATCHDOG_USEC = 1 s)"
+    # SIGTERM came in the middle of the next attempt: it stopped within systemd's TimeoutStopSec
+    assert t_exit - t_term < 10.0, f"{t_exit - t_term:.1f} s from SIGTERM to exit"
     assert any(m.startswith("STATUS=") for m in msgs)
     assert "ready: policy" in out and "Traceback" not in out
     # the harvest attempts were recorded
