@@ -78,7 +78,12 @@ def test_notify_order_watchdog_and_sigterm(tmp_path, rig):
             sent_term, t_term = True, time.monotonic()
     if proc.poll() is None and not sent_term:
         proc.send_signal(signal.SIGTERM)  # no harvest in time: stop it anyway, the asserts say why
-    out = proc.communicate(timeout=30)[0]
+    try:
+        out = proc.communicate(timeout=30)[0]
+    except subprocess.TimeoutExpired:
+        proc.kill()  # never leave a service running behind the test session
+        out = proc.communicate()[0]
+        pytest.fail(f"no exit within 30 s of SIGTERM: {out[-2000:]}")
     t_exit = time.monotonic()
     srv.close()
     msgs = [m for _, m in got]
