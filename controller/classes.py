@@ -7,3 +7,7 @@ from __future__ import annotations
 
 CLASSES = ("background", "tomato", "branch")
 CLASS_BACKGROUND, CLASS_TOMATO, CLASS_BRANCH = (CLASSES.index(c) for c in CLASSES)
+
+RIPENESS = ("green", "turning", "ripe")  # a fruit's ripeness stage, the index is its id
+RIPENESS_OF = {"green": "green", "unripe": "green", "turning": "turning", "half_ripened": "turning",
+               "red": "ripe", "ripe": "ripe", "fully_ripened": "ripe"}  # names used by scenes and label sets

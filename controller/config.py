@@ -83,6 +83,14 @@ def _host(v) -> str | None:
     return "must be a host name or an IP address"
 
 
+def _ripeness_list(v) -> str | None:
+    from controller.classes import RIPENESS
+
+    if not v or not all(isinstance(x, str) and x in RIPENESS for x in v):
+        return f"must list one or more of {', '.join(RIPENESS)}"
+    return None
+
+
 def _public_keys(v) -> str | None:
     if not v:
         return "must list at least one public key"
@@ -191,6 +199,8 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
     },
     "harvest": {
         "stabilize": Key(bool, True, "the branch arm holds the peduncle during the pick (false: it only goes there)"),
+        "pick": Key(list, ["ripe"], "ripeness stages to pick (green, turning, ripe); fruits at other stages are "
+                    "left and recorded as seen (needs a segmenter that tells ripeness)", _ripeness_list),
     },
     "tracking": {
         "enabled": Key(bool, False, "re-perceive the targets while the arms approach and steer to the fused estimate "

@@ -53,6 +53,9 @@ class HarvestConfig:
     #: close the branch gripper on the peduncle before the pick (False: the branch arm goes to the
     #: branch but does not hold it; config `harvest.stabilize`, `harvest bench hil --no-stabilize`)
     stabilize: bool = True
+    #: ripeness stages picked (controller.classes.RIPENESS; config `harvest.pick`); fruits at
+    #: other stages are left and counted in the attempt's phases["fruits_seen"]
+    pick: tuple[str, ...] = ("ripe",)
     min_confidence: float = 0.2
     rate_hz: float = DEFAULT_TASK.rate_hz
     realtime: bool = False
@@ -230,23 +233,28 @@ class Harvester:
         self.healthy()
         if self.segment is not None:
             ts = time.perf_counter()
-            mask = self._bounded(lambda: self.segment(frame.rgb, frame.depth_mm), deadline)
+            mask, ripeness = self._bounded(lambda: self._segment(frame), deadline)
             att.phases["segment_ms"] = 1000 * (time.perf_counter() - ts)
         elif frame.mask is not None:
-            mask = frame.mask
+            mask, ripeness = frame.mask, None
         else:
             raise AttemptFailed("PERCEIVE", "no segmenter configured and the camera sends no mask")
         self.healthy()
         tg = time.perf_counter()
         localizer = self.localizer_factory(frame.intrinsics, frame.cam_to_robot)
-        result = self._bounded(lambda: localizer.locate(frame.depth_mm, mask), deadline)
+        result = self._bounded(lambda: self._locate(localizer, frame, mask, ripeness), deadline)
         att.phases["geometry_ms"] = 1000 * (time.perf_counter() - tg)
+        seen = result.seen if isinstance(result, NoTarget) else result.details.get("seen", {})
+        if seen:
+            att.phases["fruits_seen"] = dict(seen)
         if isinstance(result, NoTarget):
             raise AttemptFailed("PERCEIVE", f"no target: {result.reason}")
         if result.confidence < self.cfg.min_confidence:
             raise AttemptFailed("PERCEIVE", f"no target: confidence {result.confidence:.2f} too low")
         att.target = {"tomato_center": result.tomato_center.tolist(), "tomato_radius": result.tomato_radius,
                       "branch_point": result.branch_point.tolist(), "confidence": result.confidence}
+        if result.details.get("ripeness"):
+            att.target["ripeness"] = result.details["ripeness"]
         self._perceived_at = frame.stamp
         self._leave("PERCEIVE", t0, att)
         return result
@@ -262,6 +270,20 @@ class Harvester:
                 att.phases["tracking_thread_alive"] = True
                 return
 
+    def _segment(self, frame) -> tuple[np.ndarray, np.ndarray | None]:
+        """(class mask, per-pixel ripeness ids or None) of a frame: a segmenter that finds fruit
+        instances and their ripeness (`segment`) gives both, a plain one only the mask."""
+        if hasattr(self.segment, "segment"):
+            seg = self.segment.segment(frame.rgb, frame.depth_mm)
+            return seg.mask, seg.ripeness_map()
+        return self.segment(frame.rgb, frame.depth_mm), None
+
+    def _locate(self, localizer, frame, mask: np.ndarray, ripeness: np.ndarray | None):
+        """The localizer's result; only fruits at a stage in `cfg.pick`, when the frame says ripeness."""
+        if ripeness is None:
+            return localizer.locate(frame.depth_mm, mask)
+        return localizer.locate(frame.depth_mm, mask, ripeness, tuple(self.cfg.pick))
+
     def _frame(self):
         with self._camera_lock:
             return self.camera.get_frame()
@@ -270,10 +292,10 @@ class Harvester:
         """One frame's targets for the tracker (tomato centre m, branch point m, frame stamp s), or
         None when it shows none good enough; camera and perception errors raise."""
         frame = self._frame()
-        mask = self.segment(frame.rgb, frame.depth_mm) if self.segment is not None else frame.mask
+        mask, ripeness = self._segment(frame) if self.segment is not None else (frame.mask, None)
         if mask is None:
             return None
-        result = self.localizer_factory(frame.intrinsics, frame.cam_to_robot).locate(frame.depth_mm, mask)
+        result = self._locate(self.localizer_factory(frame.intrinsics, frame.cam_to_robot), frame, mask, ripeness)
         if isinstance(result, NoTarget) or result.confidence < self.cfg.min_confidence:
             return None
         return result.tomato_center, result.branch_point, frame.stamp

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -24,7 +25,7 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from controller.camera_model import Intrinsics, backproject
-from controller.classes import CLASS_BRANCH, CLASS_TOMATO
+from controller.classes import CLASS_BRANCH, CLASS_TOMATO, RIPENESS
 from controller.task import branch_grasp_point
 
 
@@ -36,12 +37,13 @@ class PerceptionConfig:
     outlier_std: float = 2.0
     cluster_eps: float = 0.012  # m
     cluster_min_points: int = 15
-    tomato_radius: tuple[float, float] = (0.035, 0.070)  # m, plausible radii
+    tomato_radius: tuple[float, float] = (0.022, 0.070)  # m, plausible radii (fruit Ø 44-140 mm)
     sphere_inlier: float = 0.003  # m
     min_tomato_points: int = 40
     max_sphere_rms: float = 0.004  # m
     branch_radius: float = 0.00625  # m, prior (Ø 10-15 mm)
     branch_search: float = 0.30  # m around the tomato
+    attach_radius: float = 0.05  # m: a fruit whose surface is this close to a peduncle point hangs from it
     line_inlier: float = 0.006  # m from the RANSAC line
     min_branch_points: int = 25
     min_range: float = 0.15  # m, depth window of the camera
@@ -66,6 +68,7 @@ class Target:
 @dataclass
 class NoTarget:
     reason: str
+    seen: dict = field(default_factory=dict)  # fruits seen per ripeness stage (none of them may be picked)
 
 
 def _validate(depth: np.ndarray, mask: np.ndarray, intr: Intrinsics) -> str | None:
@@ -236,18 +239,25 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
 class Localizer:
     """Turns (depth, class mask) frames into a `Target` or a `NoTarget`."""
 
+    def _disk(self, fit: dict) -> tuple[float, float, float, np.ndarray] | None:
+        """A fitted sphere's projected disk: centre u, v (px), radius (px) and the centre in the
+        camera frame (m); None behind the camera."""
+        inv = np.linalg.inv(self.cam_to_robot)
+        c = inv[:3, :3] @ fit["center"] + inv[:3, 3]
+        if c[2] <= 0:
+            return None
+        rad = self.intr.fx * fit["radius"] / c[2]
+        return self.intr.fx * c[0] / c[2] + self.intr.cx, self.intr.fy * c[1] / c[2] + self.intr.cy, rad, c
+
     def _disk_consistent(self, fit: dict, tomato_px: np.ndarray, depth: np.ndarray) -> bool:
         """The fitted sphere must agree with the image: inside its projected disk the camera must not
         see *through* it (depth well behind the sphere's front on non-tomato pixels; leaves in front
         of it are fine, so occluded fruit passes), some of the disk must be tomato, and the tomato
         pixels right around the disk must not extend far beyond it."""
-        inv = np.linalg.inv(self.cam_to_robot)
-        c = inv[:3, :3] @ fit["center"] + inv[:3, 3]
-        if c[2] <= 0:
+        disk = self._disk(fit)
+        if disk is None:
             return False
-        rad = self.intr.fx * fit["radius"] / c[2]
-        u = self.intr.fx * c[0] / c[2] + self.intr.cx
-        v = self.intr.fy * c[1] / c[2] + self.intr.cy
+        u, v, rad, c = disk
         h, w = tomato_px.shape
         x0, x1 = int(max(0, np.floor(u - 1.6 * rad))), int(min(w, np.ceil(u + 1.6 * rad) + 1))
         y0, y1 = int(max(0, np.floor(v - 1.6 * rad))), int(min(h, np.ceil(v + 1.6 * rad) + 1))
@@ -276,7 +286,41 @@ class Localizer:
             raise ValueError("camera extrinsic must be a finite 4x4 matrix")
         self.cfg = config or PerceptionConfig()
 
-    def locate(self, depth: np.ndarray, mask: np.ndarray) -> Target | NoTarget:
+    def _fit_ripeness(self, fit: dict, ripeness: np.ndarray) -> str | None:
+        """The ripeness stage most of the fruit pixels inside a fitted sphere's projected disk
+        have in `ripeness` (RIPENESS ids, −1 none), or None when none has one."""
+        disk = self._disk(fit)
+        if disk is None:
+            return None
+        u, v, rad, _ = disk
+        h, w = ripeness.shape
+        x0, x1 = int(max(0, np.floor(u - rad))), int(min(w, np.ceil(u + rad) + 1))
+        y0, y1 = int(max(0, np.floor(v - rad))), int(min(h, np.ceil(v + rad) + 1))
+        if x0 >= x1 or y0 >= y1:
+            return None
+        vs, us = np.ogrid[y0:y1, x0:x1]
+        r = ripeness[y0:y1, x0:x1][((us - u) ** 2 + (vs - v) ** 2) <= rad**2]
+        r = r[r >= 0]
+        return RIPENESS[int(np.bincount(r, minlength=len(RIPENESS)).argmax())] if len(r) else None
+
+    def _choose(self, fits: list[dict], pts_b: np.ndarray, cam: np.ndarray) -> dict:
+        """The fruit to pick: of those hanging from the seen peduncle (surface within
+        `attach_radius` of a peduncle point), the highest, which on a truss is the one nearest the
+        stem and the first to ripen; with none hanging from it, the best-seen fruit (most sphere
+        inliers, then the nearest)."""
+        if len(pts_b):
+            sub = pts_b[:: max(1, len(pts_b) // 3000)]
+            hanging = [f for f in fits if float(np.min(np.linalg.norm(sub - f["center"], axis=1))) - f["radius"]
+                       <= self.cfg.attach_radius]
+            if hanging:
+                return max(hanging, key=lambda f: float(f["center"][2]))
+        return max(fits, key=lambda f: (f["inliers"], -np.linalg.norm(f["center"] - cam)))
+
+    def locate(self, depth: np.ndarray, mask: np.ndarray, ripeness: np.ndarray | None = None,
+               pick: Sequence[str] | None = None) -> Target | NoTarget:
+        """The target in one frame. With a `ripeness` map ((h, w) RIPENESS ids per fruit pixel, −1
+        none) and the stages to `pick`, only a fruit at one of those stages is chosen; the others
+        are counted in the result's details["seen"] (and in the NoTarget's reason when none may be picked)."""
         why = _validate(depth, mask, self.intr)
         if why:
             return NoTarget(why)
@@ -298,11 +342,22 @@ class Localizer:
         if not good:
             return NoTarget("no tomato cluster fits a sphere of plausible radius")
         cam = self.cam_to_robot[:3, 3]
-        tomato = max(good, key=lambda f: (f["inliers"], -np.linalg.norm(f["center"] - cam)))
+        seen: dict[str, int] = {}
+        if ripeness is not None and ripeness.shape == mask.shape:
+            for f in good:
+                f["ripeness"] = self._fit_ripeness(f, ripeness) or "unknown"
+                seen[f["ripeness"]] = seen.get(f["ripeness"], 0) + 1
+            if pick is not None:
+                good = [f for f in good if f["ripeness"] in pick]
+                if not good:
+                    listed = ", ".join(f"{n} {k}" for k, n in sorted(seen.items()))
+                    return NoTarget(f"no fruit ripe enough to pick in view ({listed}; picking {', '.join(pick)})",
+                                    seen=seen)
         br_px = mask == CLASS_BRANCH
         if not br_px.any():
             return NoTarget("no branch pixels in the mask")
         pts_b = _to_robot(backproject(d, self.intr, br_px), self.cam_to_robot)
+        tomato = self._choose(good, pts_b, cam)
         near = pts_b[np.linalg.norm(pts_b - tomato["center"], axis=1) < cfg.branch_search]
         if len(near) < cfg.min_branch_points:
             return NoTarget(f"only {len(near)} branch points near the tomato")
@@ -323,4 +378,5 @@ class Localizer:
                       branch_axis=branch["axis"], confidence=float(np.sqrt(max(conf_t, 0) * max(conf_b, 0))),
                       details={"tomato": {k: v for k, v in tomato.items() if k != "center"},
                                "branch": {k: v for k, v in branch.items() if k not in ("point", "axis")},
-                               "tomato_candidates": len(good)})
+                               "tomato_candidates": len(good), "seen": seen,
+                               "ripeness": tomato.get("ripeness")})

@@ -178,6 +178,10 @@ def summary(rows: list[dict]) -> dict:
     for s in states:
         timing[s] = summarise([r["timings"][s] for r in rows if s in r["timings"]], ("p50", "p95", "max", "n"))
     total = [sum(r["timings"].values()) for r in rows if r["outcome"] == "success"]
+    seen: dict[str, int] = {}
+    for r in rows:  # fruits the segmenter saw per ripeness stage, picked or left (harvest.pick)
+        for stage, k in (r.get("phases") or {}).get("fruits_seen", {}).items():
+            seen[stage] = seen.get(stage, 0) + int(k)
     return {
         "attempts": n,
         "successes": sum(r["outcome"] == "success" for r in rows),
@@ -185,4 +189,5 @@ def summary(rows: list[dict]) -> dict:
         "failures_by_cause": dict(sorted(causes.items(), key=lambda kv: -kv[1])),
         "timing_s": timing,
         "cycle_s_successful": summarise(total, ("p50", "max")) if total else None,
+        "fruits_seen_by_ripeness": dict(sorted(seen.items())),
     }

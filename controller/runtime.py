@@ -68,8 +68,12 @@ def verify_card(path: str | Path, trusted_keys: Sequence[str] | None = None) -> 
     return card
 
 
-def session_options(threads: int = 1) -> ort.SessionOptions:
+def session_options(threads: int = 1, fixed_dims: dict[str, int] | None = None) -> ort.SessionOptions:
+    """Single-stream CPU options, no spinning; `fixed_dims` pins named free dimensions of the
+    graph (ONNX Runtime then plans that size as if it were static, which is faster)."""
     so = ort.SessionOptions()
+    for name, value in (fixed_dims or {}).items():
+        so.add_free_dimension_override_by_name(name, int(value))
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL

@@ -241,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
 
         hc = HarvestConfig(rate_hz=cfg["rates"]["loop_hz"], realtime=cfg["rates"]["realtime"],
                            safety=SafetyLimits.from_config(cfg["safety"]), stabilize=cfg["harvest"]["stabilize"],
+                           pick=tuple(cfg["harvest"]["pick"]),
                            tracking=TrackingLimits.from_config(cfg["tracking"]))
         wd = Watchdog()
         localizer = noisy_localizer(Localizer, cfg["bench"]["localisation_noise_mm"] / 1000, cfg["bench"]["noise_seed"])

@@ -1,8 +1,9 @@
 """Segmenter export: a trained UNetLite checkpoint → models/segmenter.pt and segmenter.onnx + cards.
 
-ONNX: input `image` (1, 4, 240, 320) float32 normalised RGB-D, output `logits` (1, 3, 240, 320);
-opset 20, weights inside the one file, fingerprint (classes, input size, normalisation) and card
-in the metadata. Parity: argmax of ONNX Runtime against torch on rendered frames.
+ONNX: input `image` (1, 4, H, W) float32 normalised RGB-D (H, W: the working size, any multiple
+of 16), outputs `logits` (1, 3, H, W), `ripeness` (1, 3, H, W) and `core` (1, 1, H, W); opset 20,
+weights inside the one file, fingerprint (classes, ripeness stages, input rule, normalisation,
+outputs) and card in the metadata. Parity: argmax of ONNX Runtime against torch on rendered frames.
 """
 
 from __future__ import annotations
@@ -18,7 +19,15 @@ import onnx
 import torch as th
 
 from controller.runtime import CARD_KEY, FINGERPRINT_KEY, card_path, sha256_file
-from controller.segmentation import IN_CHANNELS, INPUT_HEIGHT, INPUT_WIDTH, OnnxSegmenter, preprocess, segmenter_fingerprint
+from controller.segmentation import (
+    IN_CHANNELS,
+    INPUT_HEIGHT,
+    INPUT_WIDTH,
+    OUTPUTS,
+    OnnxSegmenter,
+    preprocess,
+    segmenter_fingerprint,
+)
 from controller.signing import write_signed_card
 from export.policy import OPSET, set_metadata
 from sim.train_seg import load_segmenter
@@ -29,8 +38,10 @@ def export_segmenter(model: th.nn.Module, dst: Path, card: dict) -> dict:
     model = model.eval()
     example = th.zeros(1, IN_CHANNELS, INPUT_HEIGHT, INPUT_WIDTH)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    th.onnx.export(model, (example,), str(dst), input_names=["image"], output_names=["logits"],
-                   opset_version=OPSET, dynamo=True, external_data=False)
+    h, w = th.export.Dim("h16", min=1, max=64), th.export.Dim("w16", min=1, max=64)
+    th.onnx.export(model, (example,), str(dst), input_names=["image"], output_names=list(OUTPUTS),
+                   opset_version=OPSET, dynamo=True, external_data=False,
+                   dynamic_shapes=({2: 16 * h, 3: 16 * w},))
     m = onnx.load(str(dst))
     fp = segmenter_fingerprint()
     set_metadata(m, {FINGERPRINT_KEY: json.dumps(fp), CARD_KEY: json.dumps(card)})
@@ -49,7 +60,7 @@ def argmax_parity(model: th.nn.Module, onnx_path: Path, frames: list[tuple[np.nd
     with th.inference_mode():
         for rgb, depth in frames:
             x = preprocess(rgb, depth)
-            ref = model(th.as_tensor(x)).numpy()[0]
+            ref = model(th.as_tensor(x))[0].numpy()[0]
             got = seg.logits(rgb, depth)
             worst = max(worst, float(np.abs(ref - got).max()))
             same += int((ref.argmax(0) == got.argmax(0)).sum())
@@ -57,8 +68,62 @@ def argmax_parity(model: th.nn.Module, onnx_path: Path, frames: list[tuple[np.nd
     return {"frames": len(frames), "argmax_agreement": same / max(total, 1), "max_abs_logit_diff": worst}
 
 
-def ship_segmenter(run: Path, checkpoint: str, out_dir: Path, eval_seeds: list[int], parity_frames: int = 100) -> dict:
-    """Export the run's checkpoint, check parity, score it on `eval_seeds` and write the cards."""
+PHOTO_LICENCE = ("Laboro Tomato (Laboro.AI Inc.), CC BY-NC-SA 4.0 "
+                 "(https://creativecommons.org/licenses/by-nc-sa/4.0/): non-commercial use, share alike, "
+                 "with attribution; the weights learnt from these photos carry that licence")
+
+
+def seg_command(args: dict) -> str:
+    """The `harvest train-seg` line that reproduces a run from its args.json: every --data, and
+    every option that differs from its default."""
+    from dataclasses import fields
+
+    from sim.run_args import SegArgs
+
+    parts = ["harvest train-seg"] + [f"--data {d}" for d in args["data"]]
+    for f in fields(SegArgs):
+        if f.name in ("data", "resume", "crop", "class_weights") or f.name not in args:
+            continue
+        default = f.default
+        if args[f.name] != default and args[f.name] is not None:
+            parts.append(f"--{f.name.replace('_', '-')} {args[f.name]}")
+    return " ".join(parts)
+
+
+def _init_run(init: str | None) -> dict | None:
+    """The command and wall time of the run whose checkpoint `init` is (and of the run it started
+    from, and so on), when its folder says."""
+    if not init or not (Path(init).parent / "args.json").exists():
+        return None
+    run = Path(init).parent
+    a = json.loads((run / "args.json").read_text())
+    rows = list(csv.DictReader((run / "metrics.csv").open())) if (run / "metrics.csv").exists() else []
+    return {"command": seg_command(a), "wall_s": float(rows[-1]["wall_s"]) if rows else None, "init": a.get("init"),
+            "init_run": _init_run(a.get("init"))}
+
+
+def _data_card(args: dict) -> dict:
+    """What the run was trained on, per --data source, with the photos' licence when photos were used."""
+    sources = []
+    for spec in args["data"]:
+        kind, _, rest = spec.partition(":")
+        entry = {"source": spec, "kind": kind, "samples": {k: v for k, v in args.get("sets", {}).items()
+                                                          if k.split(":", 1)[1].startswith(rest.split(":")[0])}}
+        if kind == "synthetic":
+            entry["what"] = "frames rendered by sim/dataset.py (harvest dataset), not real photos"
+        else:
+            entry["what"] = (f"labelled photos; the {args['val_share']:.0%} that controller.photos.split_of puts "
+                             "on the val side held out, never trained on")
+            if "real-photos" in rest or "laboro" in rest.lower():
+                entry["licence"] = PHOTO_LICENCE
+        sources.append(entry)
+    return {"sources": sources, "real_photos": any(s["kind"] == "real" for s in sources)}
+
+
+def ship_segmenter(run: Path, checkpoint: str, out_dir: Path, eval_seeds: list[int], parity_frames: int = 60,
+                   tier: str = "greenhouse", photos: list[Path] | None = None) -> dict:
+    """Export the run's checkpoint, check parity, score it on `eval_seeds` of `tier` and on the
+    held-out side of each labelled photo folder in `photos`, and write the cards."""
     from sim.dataset import FrameRenderer
     from sim.perception_eval import eval_segmenter
 
@@ -69,32 +134,43 @@ def ship_segmenter(run: Path, checkpoint: str, out_dir: Path, eval_seeds: list[i
     wall = float(rows[-1]["wall_s"]) if rows else None
     ck = th.load(run / checkpoint, weights_only=False)
     trained = {
-        "command": f"harvest train-seg --data {args['data']} --run {args['run']} --epochs {args['epochs']} "
-                   f"--width {args['width']} --seed {args['seed']}",
-        "seed": args["seed"], "epochs": args["epochs"], "checkpoint": checkpoint,
-        "checkpoint_epoch": ck.get("epoch"), "wall_s": wall, "params": args.get("params"),
-        "validation_at_checkpoint": ck.get("val"),
-        "machine": f"{platform.machine()}, 2 CPU cores, no GPU",
+        "command": seg_command(args),
+        "seed": args["seed"], "epochs": args["epochs"], "steps": args["epochs"] * args["steps_per_epoch"],
+        "checkpoint": checkpoint, "checkpoint_epoch": ck.get("epoch"), "wall_s": wall, "params": args.get("params"),
+        "validation_at_checkpoint": ck.get("val"), "init": args.get("init"),
+        "init_run": _init_run(args.get("init")),
+        "machine": f"{platform.machine()}, 2 CPU cores shared by two runs, no GPU",
     }
-    data = {"train": "harvest dataset --split train --count 2400 (seeds 0..2,399)",
-            "val": "harvest dataset --split val --count 300 (seeds 900,000..900,299)",
-            "test": f"frames rendered from seeds {eval_seeds[0]:,}..{eval_seeds[-1]:,}",
-            "note": "synthetic frames (sim/dataset.py), not real photos"}
+    data = _data_card(args)
     out_dir.mkdir(parents=True, exist_ok=True)
     pt = out_dir / "segmenter.pt"
     th.save({"model": model.state_dict(), "width": args["width"]}, pt)
-    card = {"name": "segmenter", "arch": f"UNetLite width {args['width']}", "trained": trained, "data": data,
-            "written": time.strftime("%Y-%m-%d %H:%M:%S")}
+    card = {"name": "segmenter", "arch": f"UNetLite width {args['width']}, class, ripeness and fruit-core heads",
+            "trained": trained, "data": data, "written": time.strftime("%Y-%m-%d %H:%M:%S")}
+    if data["real_photos"]:
+        card["licence"] = PHOTO_LICENCE
     write_signed_card(card_path(pt), {**card, "sha256": sha256_file(pt)})
     onnx_path = out_dir / "segmenter.onnx"
     export_segmenter(model, onnx_path, card)
-    with FrameRenderer() as r:
-        frames = [(f.rgb, f.depth) for f in (r.render(s).frame for s in range(900_500, 900_500 + parity_frames))]
+    frames = []
+    for t in ("simple", "greenhouse"):
+        with FrameRenderer(t) as r:
+            frames += [(f.rgb, f.depth) for f in (r.render(s).frame for s in range(900_500, 900_500 + parity_frames // 2))]
     par = argmax_parity(model, onnx_path, frames)
-    metrics = eval_segmenter(eval_seeds, onnx_path)
+    metrics = eval_segmenter(eval_seeds, onnx_path, tier=tier)
     metrics.pop("confusion", None)
     full = json.loads(onnx_path.with_suffix(".json").read_text())
     full["parity"] = par
-    full["metrics"] = metrics
+    full["metrics"] = {tier: metrics}
+    real = {}
+    for folder in photos or []:
+        from controller.photo_eval import score_photos
+        from controller.photos import read_photos, split_of
+
+        ps = read_photos(folder)
+        figures, _ = score_photos(OnnxSegmenter(onnx_path, threads=1), [p for p in ps.photos if split_of(p) == "val"])
+        real[str(folder)] = {**figures, "split": "val (controller.photos.split_of)", "format": ps.format}
+    if real:
+        full["metrics"]["real_photos"] = real
     write_signed_card(card_path(onnx_path), full)
-    return {"onnx": str(onnx_path), "pt": str(pt), "parity": par, "metrics": metrics}
+    return {"onnx": str(onnx_path), "pt": str(pt), "parity": par, "metrics": full["metrics"]}

@@ -1,8 +1,9 @@
-"""`harvest train | eval | compare | export | train-seg | eval-seg`: learning and scoring the models."""
+"""`harvest train | eval | compare | export | train-seg | eval-seg | eval-photos`: learning and scoring the models."""
 
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,6 +52,9 @@ class ExportOptions:
     checkpoint: str = option("best.zip", "policy: best.zip or snapshots/model-N.zip; segmenter: best.pt")
     out: str = option("models", "where the model files and cards go")
     seeds: str = option(HELD_OUT, "held-out scenes the card's metrics come from")
+    tier: str = option("greenhouse", "segmenter: the tier of those scenes; " + TIER_HELP, choices=TIERS)
+    photos: str | None = option(None, "segmenter: labelled photo folders (comma-separated) whose held-out side is "
+                                "scored into the card")
 
 
 @dataclass
@@ -58,6 +62,23 @@ class EvalSegOptions:
     seeds: str = option(HELD_OUT, SEEDS_HELP)
     model: str | None = option(None, "segmenter ONNX (default models/segmenter.onnx)")
     json: str | None = option(None, "write the metrics here too")
+    tier: str = option("simple", TIER_HELP, choices=TIERS)
+    depth: bool = option(True, "score from colour alone (the depth channel left empty)", flag="--no-depth")
+
+
+@dataclass
+class EvalPhotosOptions:
+    data: str = option(None, "folder of labelled photos", required=True)
+    format: str | None = option(None, "label format (default: detected from the folder)",
+                                choices=["supervisely", "yolo-seg", "coco"])
+    json: str | None = option(None, "write the figures here too")
+    model: str | None = option(None, "segmenter ONNX (default models/segmenter.onnx)")
+    masks_out: str | None = option(None, "write each photo's predicted mask here as <photo file name>.png")
+    picture: str | None = option(None, "PNG of a few photos with predicted and labelled outlines "
+                                        "(default: beside --json)")
+    split: str = option("all", "which photos: all, or the held-out val (or train) side of controller.photos.split_of",
+                        choices=["all", "val", "train"])
+    min_fruit_px: int = option(32, "fruits count when they show more than this squared (px)", min=1)
 
 
 def run_training(module: str, function: str, args, folder: Path) -> int:
@@ -122,8 +143,9 @@ def cmd_export(o: ExportOptions) -> int:
             raise CliError(f"{run} holds no {ckpt} of a segmenter run (harvest train-seg)")
         from export.segmenter import ship_segmenter
 
+        photos = [Path(p) for p in o.photos.split(",") if p] if o.photos else []
         try:
-            out = ship_segmenter(run, ckpt, Path(o.out), seed_list)
+            out = ship_segmenter(run, ckpt, Path(o.out), seed_list, tier=o.tier, photos=photos)
         except ValueError as exc:
             raise CliError(str(exc)) from None
         write_json(out, None)
@@ -157,10 +179,49 @@ def cmd_eval_seg(o: EvalSegOptions) -> int:
     seed_list = seeds(o.seeds)
     output_file(o.json, "--json")
     try:
-        res = eval_segmenter(seed_list, segmenter_model(o.model))
+        res = eval_segmenter(seed_list, segmenter_model(o.model), tier=o.tier, depth=o.depth)
     except (ValueError, ModelError) as exc:
         raise CliError(str(exc)) from None
     write_json(res, o.json)
+    return 0
+
+
+def cmd_eval_photos(o: EvalPhotosOptions) -> int:
+    """Score the segmenter on labelled photos (no simulator needed: this runs on the robot PC too)."""
+    from controller.photo_eval import outline_picture, score_photos
+    from controller.photos import PhotoSetError, read_photos, split_of
+    from controller.runtime import ModelError
+    from controller.segmentation import OnnxSegmenter
+
+    out = output_file(o.json, "--json")
+    pic = output_file(o.picture, "--picture") or (out.with_suffix(".png") if out else None)
+    masks = output_dir(o.masks_out, "--masks-out") if o.masks_out else None
+    try:
+        ps = read_photos(o.data, o.format)
+    except PhotoSetError as exc:
+        raise CliError(str(exc)) from None
+    for p in ps.problems:
+        print(f"warning: left out {p}", file=sys.stderr)
+    photos = [p for p in ps.photos if o.split == "all" or split_of(p) == o.split]
+    if not photos:
+        raise CliError(f"{o.data}: no photo on the {o.split} side")
+    try:
+        seg = OnnxSegmenter(segmenter_model(o.model), threads=1)
+    except (ValueError, ModelError) as exc:
+        raise CliError(str(exc)) from None
+
+    def progress(i: int, n: int) -> None:
+        if i % 10 == 0 or i == n:
+            print(f"scored {i}/{n} photos", file=sys.stderr, flush=True)
+
+    figures, shown = score_photos(seg, photos, masks, o.min_fruit_px, progress)
+    figures["problems"] = ps.problems + figures["problems"]
+    figures.update({"data": str(o.data), "format": ps.format, "split": o.split, "model": str(seg.path),
+                    "model_sha256": seg.card.get("sha256"), "threads": 1})
+    if pic is not None:
+        outline_picture(shown, pic)
+        figures["picture"] = str(pic)
+    write_json(figures, o.json)
     return 0
 
 
@@ -188,12 +249,19 @@ def register(sub) -> None:
     command(sub, "compare", "decoupled vs MLP policy vs RRT-Connect on the same scenes (JSON, Markdown, PNG)",
             CompareOptions, cmd_compare)
     command(sub, "export", "export a trained network to ONNX (with its card) into models/", ExportOptions, cmd_export)
-    p = sub.add_parser("train-seg", help="train the U-Net-like segmenter on rendered frames")
+    p = sub.add_parser("train-seg", help="train the U-Net-like segmenter on rendered frames and labelled photos")
     add_options(p, SegArgs)
+    p.add_argument("--data", action="append", metavar="KIND:DIR",
+                   help="synthetic:DIR (harvest dataset, with train/ and val/) or real:DIR[:FORMAT] (labelled "
+                        "photos: supervisely, yolo-seg, coco; a fifth held out); repeat for several "
+                        "(default: synthetic:data/frames)")
+
     def run_seg(args) -> int:
-        a = options(SegArgs, args)
+        a = options(SegArgs, args, **({"data": tuple(args.data)} if args.data else {}))
         return run_training("sim.train_seg", "train_segmenter", a, Path(a.run))
 
     p.set_defaults(func=run_seg)
     command(sub, "eval-seg", "score the segmenter on frames rendered from held-out scene seeds", EvalSegOptions,
             cmd_eval_seg)
+    command(sub, "eval-photos", "score the segmenter on labelled photos (Supervisely, YOLO-seg, COCO)",
+            EvalPhotosOptions, cmd_eval_photos)

@@ -36,8 +36,8 @@ class DemoOptions:
 class BenchOptions:
     what: str = option(None, "which benchmark", choices=("inference", "perception", "hil", "soak", "calibration",
                                                           "env"), positional=True)
-    tier: str | None = option(None, "env: the tiers to measure, comma-separated (default all); hil: the one tier "
-                              "(default simple); " + TIER_HELP)
+    tier: str | None = option(None, "env: the tiers to measure, comma-separated (default all); hil, perception: "
+                              "the one tier (default simple); " + TIER_HELP)
     steps: int = option(600, "env: steps per tier", min=1, max=10**7)
     json: str | None = option(None, "write the results here")
     n: int = option(5000, "calls per measurement (inference)", min=1)
@@ -101,7 +101,7 @@ def cmd_bench(o: BenchOptions) -> int:
         seed_list = seeds(o.seeds or "1000000:200")
         try:
             model = segmenter_model(o.model) if o.mask_source == "segmenter" else Path("-")
-            res = bench_perception(seed_list, model, mask_source=o.mask_source)
+            res = bench_perception(seed_list, model, mask_source=o.mask_source, tier=o.tier or "simple")
         except (ValueError, ModelError) as exc:
             raise CliError(str(exc)) from None
         write_json(res, o.json)

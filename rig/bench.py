@@ -60,12 +60,16 @@ def bench_inference(n: int = 5000) -> dict:
         out["segmenter_onnx_ms"] = _lat(lambda f: ort_seg.logits(*f), frame, m, warm=5)
         out["segmenter_torch_ms"] = _lat(torch_logits, frame, m, warm=5)
         out["segmenter_onnx_mask_ms"] = _lat(lambda f: ort_seg(*f), frame, m, warm=5)
+        out["segmenter_onnx_segment_ms"] = _lat(lambda f: ort_seg.segment(*f), frame, m, warm=5)
+        photo = rng.integers(0, 256, (1008, 756, 3), dtype=np.uint8)
+        out["segmenter_onnx_photo_1008x756_ms"] = _lat(lambda f: ort_seg.segment(f), photo, m, warm=2)
         out["segmenter_onnx_2threads_ms"] = _lat(lambda f: ort_seg2.logits(*f), frame, m, warm=5)
         th.set_num_threads(2)
         out["segmenter_torch_2threads_ms"] = _lat(torch_logits, frame, m, warm=5)
         th.set_num_threads(1)
         out["segmenter_note"] = ("logits: resize + normalise + network on one 640x480 RGB-D frame; mask: also the "
-                                 "bilinear upsampling and argmax to 640x480")
+                                 "bilinear upsampling and argmax to 640x480; segment: also the fruit instances and "
+                                 "their ripeness; photo: segment of a 1008x756 colour photo (network at 512x384)")
     else:
         out["segmenter_missing"] = "models/segmenter.onnx or segmenter.pt not shipped"
     return out

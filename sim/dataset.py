@@ -12,6 +12,8 @@ Layout of a split directory (`harvest dataset --split S --count N --out DIR`):
   DIR/S/color/<seed>.png   RGB (8-bit PNG)
   DIR/S/depth/<seed>.png   depth, 16-bit PNG, millimetres, 0 = no return
   DIR/S/mask/<seed>.png    class per pixel: 0 background, 1 tomato, 2 branch
+  DIR/S/instances/<seed>.png  one id per fruit (and the peduncle) per pixel, 0 background; the
+                           record's `instances` gives each id's part, class and ripeness
   DIR/S/frames.jsonl       one JSON line per frame: files, seed, intrinsics, cam_to_robot (4x4,
                            camera (OpenCV axes) → robot frame, m), truth (tomato centre/radius,
                            branch grasp point and axis, m), appearance
@@ -32,7 +34,7 @@ import cv2
 import numpy as np
 
 from controller.camera_model import project
-from controller.classes import CLASSES
+from controller.classes import CLASSES, RIPENESS_OF
 from controller.seeds import split_range
 from sim.camera import DEFAULT_EYE, DEFAULT_TARGET, CameraConfig, Frame, depth_to_mm16, render
 from sim.sensor_noise import camera_colour, noisy_depth
@@ -79,10 +81,26 @@ def _hsv(h: float, s: float, v: float) -> tuple[float, float, float, float]:
 def _tomato_colour(rng: np.random.Generator) -> tuple[str, tuple]:
     r = rng.uniform()
     if r < 0.55:
-        return "ripe", _hsv(rng.uniform(0, 12) % 360, rng.uniform(0.75, 0.95), rng.uniform(0.55, 0.95))
+        return "ripe", _ripeness_colour(rng, "ripe")
     if r < 0.75:
-        return "turning", _hsv(rng.uniform(12, 35), rng.uniform(0.6, 0.95), rng.uniform(0.6, 0.95))
-    return "unripe", _hsv(rng.uniform(60, 100), rng.uniform(0.45, 0.8), rng.uniform(0.45, 0.85))
+        return "turning", _ripeness_colour(rng, "turning")
+    return "unripe", _ripeness_colour(rng, "green")
+
+
+def _ripeness_colour(rng: np.random.Generator, ripeness: str) -> tuple:
+    """A fruit colour of one ripeness stage (controller.classes.RIPENESS or a scene's own name)."""
+    stage = RIPENESS_OF.get(ripeness, ripeness)
+    if stage == "ripe":
+        return _hsv((rng.uniform(-8, 12)) % 360, rng.uniform(0.7, 0.97), rng.uniform(0.45, 0.95))
+    if stage == "turning":
+        return _hsv(rng.uniform(12, 45), rng.uniform(0.55, 0.95), rng.uniform(0.55, 0.95))
+    return _hsv(rng.uniform(55, 105), rng.uniform(0.35, 0.85), rng.uniform(0.35, 0.85))
+
+
+def _palette_ripeness(rgba) -> str:
+    """The ripeness of a fruit coloured by sim.plant's palettes (neighbours' fruits carry only a colour)."""
+    r, g, _ = rgba[:3]
+    return "ripe" if g < 0.25 else ("turning" if r > 0.7 else "green")
 
 
 def _branch_colour(rng: np.random.Generator) -> tuple[str, tuple]:
@@ -129,6 +147,7 @@ class FrameRenderer:
         """The frame of scene `seed`. `randomise=False` gives the plain simulator look (no noise)."""
         w = self.world
         scene = self.sampler.candidate(seed)
+        self.fruit_ripeness: dict[str, str] = {}
         rng = np.random.default_rng([int(seed), 77])
         app: dict = {}
         ripeness, t_rgba = _tomato_colour(rng) if randomise else ("ripe", (0.85, 0.1, 0.05, 1))
@@ -151,6 +170,8 @@ class FrameRenderer:
                     w.set_rgba(name, _leaf_colour(rng))
                     if rng.uniform() < 0.6:
                         w.set_texture(name, self._tex(rng), _leaf_colour(rng))
+            if scene.truss is not None:
+                self._greenhouse_look(rng, scene)
             ground = _hsv(rng.uniform(0, 360), rng.uniform(0.0, 0.5), rng.uniform(0.2, 0.9))
             w.set_texture("ground", self._tex(rng), ground)
             eye = np.array(DEFAULT_EYE) + rng.uniform(-1, 1, 3) * np.array([0.03, 0.05, 0.03])
@@ -180,7 +201,42 @@ class FrameRenderer:
             truth["fruits"] = [{"center": list(f.center), "radius": f.radius, "ripeness": f.ripeness}
                                for f in scene.truss.fruits]
             truth["target"] = scene.truss.target
+        truth["instances"] = self._instance_table(frame, scene, ripeness)
         return Sample(seed=int(seed), frame=frame, truth=truth, appearance=app)
+
+    def _greenhouse_look(self, rng: np.random.Generator, scene) -> None:
+        """Randomise a greenhouse plant's look: every fruit recoloured within its own ripeness stage
+        (and textured on 60 %), the leaves, stems and peduncle tinted; the ripeness stays the truth."""
+        w = self.world
+        t = scene.truss
+        fruits = {"tomato": t.fruits[t.target].ripeness}
+        fruits.update({f"truss.fruit{i}": f.ripeness for i, f in enumerate(t.fruits) if i != t.target})
+        colours = {o.name: o.rgba for o in scene.obstacles if o.kind == "fruit"}
+        fruits.update({n: _palette_ripeness(colours[n[len("plant."):]]) for n in w.part_names("fruit")
+                       if n.startswith("plant.") and n[len("plant."):] in colours})
+        self.fruit_ripeness = {n: RIPENESS_OF.get(r, r) for n, r in fruits.items()}
+        for name, ripe in fruits.items():
+            rgba = _ripeness_colour(rng, ripe)
+            w.set_rgba(name, rgba)
+            if rng.uniform() < 0.6:
+                w.set_texture(name, self._tex(rng), rgba)
+        b_kind, b_rgba = _branch_colour(rng)
+        w.set_rgba("branch", b_rgba)
+        for name in w.part_names("plant"):  # compound bodies of leaves, stems, pipes
+            if rng.uniform() < 0.7:
+                w.set_rgba(name, _leaf_colour(rng))
+
+    def _instance_table(self, frame: Frame, scene, ripeness: str) -> dict:
+        """id → part, class and ripeness (fruits) of the frame's instance map."""
+        fruit_ripe = self.fruit_ripeness
+        table = {}
+        for k, name in frame.instance_names.items():
+            if name == "branch":
+                table[str(k)] = {"part": name, "class": "branch"}
+            else:
+                r = fruit_ripeness_default(name, scene, fruit_ripe, ripeness)
+                table[str(k)] = {"part": name, "class": "tomato", "ripeness": r}
+        return table
 
     def _clutter(self, rng: np.random.Generator, scene, eye: np.ndarray, app: dict) -> None:
         w = self.world
@@ -212,6 +268,19 @@ class FrameRenderer:
             app["backdrop_x"] = x
 
 
+def fruit_ripeness_default(name: str, scene, known: dict, target_ripeness: str) -> str:
+    """The ripeness stage (controller.classes.RIPENESS) of the fruit body `name` of a rendered scene."""
+    if name in known:
+        return known[name]
+    if scene.truss is not None:
+        t = scene.truss
+        if name == "tomato":
+            return RIPENESS_OF.get(t.fruits[t.target].ripeness, "ripe")
+        if name.startswith("truss.fruit"):
+            return RIPENESS_OF.get(t.fruits[int(name[len("truss.fruit"):])].ripeness, "ripe")
+    return RIPENESS_OF.get(target_ripeness, target_ripeness) if name == "tomato" else "ripe"
+
+
 def visible_fraction(sample: Sample) -> float:
     """Share of the tomato's projected disk that the mask labels tomato (occlusion measure)."""
     f, t = sample.frame, sample.truth
@@ -232,7 +301,7 @@ def write_split(split: str, count: int, out: Path, start: int | None = None, pro
     if not (lo <= start and start + count <= hi):
         raise ValueError(f"seeds {start}..{start + count - 1} leave the {split} range {lo}..{hi - 1}")
     root = out / split
-    for sub in ("color", "depth", "mask"):
+    for sub in ("color", "depth", "mask", "instances"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     lines = root / "frames.jsonl"
     tier_file = root / "tier"
@@ -252,10 +321,11 @@ def write_split(split: str, count: int, out: Path, start: int | None = None, pro
     with FrameRenderer(tier) as r, lines.open("a") as f:
         for seed in tqdm(todo, desc=f"render {split}", unit="frame", disable=not progress, mininterval=5):
             s = r.render(seed)
-            files = {k: f"{k}/{seed}.png" for k in ("color", "depth", "mask")}
+            files = {k: f"{k}/{seed}.png" for k in ("color", "depth", "mask", "instances")}
             cv2.imwrite(str(root / files["color"]), cv2.cvtColor(s.frame.rgb, cv2.COLOR_RGB2BGR))
             cv2.imwrite(str(root / files["depth"]), depth_to_mm16(s.frame.depth))
             cv2.imwrite(str(root / files["mask"]), s.frame.mask)
+            cv2.imwrite(str(root / files["instances"]), s.frame.instances)
             rec = {"seed": seed, "files": files, "intrinsics": s.frame.intrinsics.as_dict(),
                    "cam_to_robot": s.frame.cam_to_robot.tolist(), "truth": s.truth, "appearance": s.appearance,
                    "pixels": {c: int((s.frame.mask == k).sum()) for k, c in enumerate(CLASSES)}}

@@ -102,14 +102,21 @@ def train_command(a: dict) -> str:
 class SegArgs:
     """Every setting of one segmenter run (`harvest train-seg`)."""
 
-    data: str = option("data/frames", "folder with train/ and val/ splits (harvest dataset)")
+    data: tuple[str, ...] = option(("synthetic:data/frames",), "synthetic:DIR or real:DIR[:FORMAT], repeatable",
+                                   cli=False)
     run: str = option("runs/segmenter", "run folder (checkpoints, metrics.csv, curves.png)")
     epochs: int = option(14, "training epochs", min=1)
-    batch: int = option(12, "frames per batch", min=1)
-    crop: tuple[int, int] = (160, 224)  # h, w of the training crops (px at the input resolution)
-    lr: float = 3e-3
+    steps_per_epoch: int = option(200, "training steps between validations and checkpoints", min=1)
+    batch: int = option(12, "samples per batch", min=1)
+    crop: tuple[int, int] = (192, 224)  # h, w of the training crops (px at the working size)
+    lr: float = option(3e-3, "peak learning rate", above=0.0)
     width: int = option(16, "channels of the first encoder stage", min=4)
     seed: int = option(0, "random seed", min=0)
     threads: int = option(2, "torch threads", min=1)
     resume: bool = option(False, "continue the run's latest checkpoint")
+    init: str | None = option(None, "start from this checkpoint's weights (e.g. a synthetic-only run's last.pt)")
+    real_share: float = option(0.4, "share of each batch drawn from real photos (when given)", min=0.0, max=1.0)
+    val_share: float = option(0.2, "share of each photo set held out for validation", above=0.0, max=0.9)
+    depth_drop: float = option(0.5, "probability of training a rendered sample without its depth", min=0.0, max=1.0)
+    heads_only: bool = option(False, "train only the ripeness and core heads (the rest of --init stays as it is)")
     class_weights: tuple[float, float, float] = (1.0, 2.0, 4.0)

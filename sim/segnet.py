@@ -14,7 +14,7 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
-from controller.segmentation import CLASSES, IN_CHANNELS
+from controller.segmentation import CLASSES, IN_CHANNELS, RIPENESS
 
 
 def _cbr(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
@@ -33,7 +33,11 @@ class _Up(nn.Module):
 
 
 class UNetLite(nn.Module):
-    """(N, 4, H, W) normalised RGB-D → (N, len(CLASSES), H, W) logits; H, W divisible by 16."""
+    """(N, 4, H, W) normalised RGB-D → class logits (N, 3, H, W), ripeness logits (N, 3, H, W) and
+    the fruit-core logit (N, 1, H, W) (controller.segmentation.OUTPUTS); H, W divisible by 16.
+    Ripeness reads the last features and the image's own (1×1 layers: it is mostly colour); the
+    core reads the half-resolution features (the distance to a fruit's edge changes slowly) and is
+    upsampled to the input size."""
 
     def __init__(self, width: int = 16, n_classes: int = len(CLASSES), in_channels: int = IN_CHANNELS) -> None:
         super().__init__()
@@ -48,8 +52,13 @@ class UNetLite(nn.Module):
         self.up1 = _Up(2 * c, c)
         self.up0 = _Up(c, c // 2)
         self.head = nn.Conv2d(c // 2, n_classes, 1)
+        # cheap extra heads (3×3 convolutions at the input resolution would cost as much as the
+        # rest of the decoder): ripeness per pixel from the last features and the image's own
+        # (1×1 layers: it is mostly colour), the core from the half-resolution features
+        self.ripeness_head = nn.Sequential(_cbr(c, c // 2, k=1), nn.Conv2d(c // 2, len(RIPENESS), 1))
+        self.core_head = nn.Conv2d(c, 1, 3, padding=1)
 
-    def forward(self, x: th.Tensor) -> th.Tensor:
+    def forward(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         s0 = self.full(x)
         s1 = self.stem(x)
         s2 = self.enc2(s1)
@@ -57,9 +66,10 @@ class UNetLite(nn.Module):
         y = self.enc4(s3)
         y = self.up3(y, s3)
         y = self.up2(y, s2)
-        y = self.up1(y, s1)
-        y = self.up0(y, s0)
-        return self.head(y)
+        half = self.up1(y, s1)
+        y = self.up0(half, s0)
+        core = F.interpolate(self.core_head(half), size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return self.head(y), self.ripeness_head(th.cat([y, s0], dim=1)), core
 
 
 def n_params(model: nn.Module) -> int:

@@ -204,3 +204,38 @@ def test_a_greenhouse_dataset_records_the_truss_and_keeps_to_its_tier(tmp_path):
     assert rec["pixels"]["tomato"] > 0
     with pytest.raises(ValueError, match="greenhouse frames"):
         write_split("train", 2, tmp_path, progress=False, tier="simple")
+
+
+def test_the_localizer_takes_the_fruit_that_hangs_from_the_seen_peduncle():
+    """Neighbouring plants show larger fruits than the target; the target is the highest fruit
+    hanging from the peduncle the mask shows (truth masks here: the choice, not the segmenter)."""
+    from controller.perception import Localizer, NoTarget
+    from sim.camera import CameraConfig, render
+
+    scenes = load_or_sample([1_000_001, 1_000_002, 1_000_004], tier="greenhouse")
+    with HarvestWorld() as world:
+        for s in scenes:
+            world.load_scene(s)
+            world.set_joints(world.model.home_dual())
+            f = render(world, CameraConfig())
+            depth = np.clip(np.round(f.depth * 1000), 0, 65535).astype(np.uint16)
+            res = Localizer(f.intrinsics, f.cam_to_robot).locate(depth, f.mask)
+            assert not isinstance(res, NoTarget), (s.seed, res)
+            assert np.linalg.norm(res.tomato_center - np.array(s.tomato_center)) < 0.01, s.seed
+            assert np.linalg.norm(res.branch_point - np.array(s.branch_point)) < 0.015, s.seed
+
+
+def test_a_dataset_frame_labels_every_fruit_with_its_ripeness(tmp_path):
+    from sim.dataset import read_index, write_split
+
+    write_split("train", 1, tmp_path, progress=False, tier="greenhouse")
+    rec = read_index(tmp_path / "train")[0]
+    import cv2
+
+    inst = cv2.imread(str(tmp_path / "train" / rec["files"]["instances"]), cv2.IMREAD_UNCHANGED)
+    table = rec["truth"]["instances"]
+    fruits = {int(k): v for k, v in table.items() if v["class"] == "tomato"}
+    assert fruits and all(v["ripeness"] in ("green", "turning", "ripe") for v in fruits.values())
+    assert table["1"]["part"] == "tomato" and table["1"]["ripeness"] == "ripe"  # the target is red
+    assert any(v["class"] == "branch" for v in table.values())
+    assert set(np.unique(inst)) - {0} <= {int(k) for k in table}

@@ -123,6 +123,8 @@ BAD_CONFIGS = {
     "untrusted key text": '[models]\ntrusted_keys = ["rsa:abc"]\n',
     "no trusted key": "[models]\ntrusted_keys = []\n",
     "unknown key": "[safety]\nmax_speed = 3\n",
+    "unknown ripeness stage": "[harvest]\npick = [\"ripe\", \"overripe\"]\n",
+    "no ripeness stage": "[harvest]\npick = []\n",
 }
 
 

@@ -41,9 +41,14 @@ def test_preprocess_checks_its_input():
     for bad in (np.zeros((480, 640), np.uint8), np.zeros((480, 640, 3), np.float32), "frame"):
         with pytest.raises(ValueError, match="colour image"):
             preprocess(bad, depth)
-    for bad in (np.zeros((240, 320), np.uint16), np.zeros((480, 640), np.int32), None):
+    for bad in (np.zeros((240, 320), np.uint16), np.zeros((480, 640), np.int32), "depth"):
         with pytest.raises(ValueError, match="depth"):
             preprocess(np.zeros((480, 640, 3), np.uint8), bad)
+    none = preprocess(np.zeros((480, 640, 3), np.uint8))  # a photo: every pixel a missing return
+    assert np.allclose(none[0, 3], x[0, 3, 0, 0]) and np.allclose(none[0, :3], x[0, :3])
+    portrait = preprocess(np.zeros((1008, 756, 3), np.uint8))
+    assert portrait.shape == (1, 4, 512, 384)  # half size, the aspect kept
+    assert preprocess(np.zeros((3024, 4032, 3), np.uint8)).shape == (1, 4, 384, 512)  # at most 512×384
 
 
 def test_logits_to_mask_upsamples():
@@ -63,7 +68,8 @@ def tiny(tmp_path_factory):
     d = tmp_path_factory.mktemp("seg-tiny")
     write_split("train", 2, d / "frames", progress=False)
     write_split("val", 1, d / "frames", progress=False)
-    args = SegArgs(data=str(d / "frames"), run=str(d / "run"), epochs=1, batch=2, width=4, threads=1)
+    args = SegArgs(data=(f"synthetic:{d / 'frames'}",), run=str(d / "run"), epochs=1, steps_per_epoch=1, batch=2,
+                   width=4, threads=1)
     run = train_segmenter(args)
     return d, run, args
 
@@ -78,7 +84,8 @@ def test_one_tiny_epoch_checkpoints_refuses_to_overwrite_and_resumes(tiny):
     d, run, args = tiny
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [1]
-    assert float(rows[0]["loss"]) > 0 and 0.0 <= float(rows[0]["val_miou"]) <= 1.0
+    miou = [k for k in rows[0] if k.endswith("_miou")]
+    assert miou and float(rows[0]["loss"]) > 0 and 0.0 <= float(rows[0][miou[0]]) <= 1.0
     assert (run / "best.pt").exists() and (run / "last.pt").exists() and (run / "curves.png").exists()
     before = th.load(run / "last.pt", weights_only=False)
     assert before["epoch"] == 1
@@ -105,7 +112,8 @@ def trained(tmp_path_factory):
     d = tmp_path_factory.mktemp("seg")
     write_split("train", 4, d / "frames", progress=False)
     write_split("val", 2, d / "frames", progress=False)
-    args = SegArgs(data=str(d / "frames"), run=str(d / "run"), epochs=2, batch=2, width=8, threads=1)
+    args = SegArgs(data=(f"synthetic:{d / 'frames'}",), run=str(d / "run"), epochs=2, steps_per_epoch=2, batch=2,
+                   width=8, threads=1)
     run = train_segmenter(args)
     return d, run, args
 
@@ -116,7 +124,7 @@ def test_training_writes_checkpoints_curves_and_resumes(trained):
 
     d, run, args = trained
     rows = (run / "metrics.csv").read_text().splitlines()
-    assert len(rows) == 3 and "val_miou" in rows[0]
+    assert len(rows) == 3 and "_miou" in rows[0]
     assert (run / "best.pt").exists() and (run / "curves.png").exists()
     with pytest.raises(ValueError, match="already holds a run"):
         train_segmenter(args)
@@ -164,3 +172,48 @@ def test_export_parity_and_checked_runtime(tiny, tmp_path):
     write_signed_card(foreign.with_suffix(".json"), {**card, "sha256": sha256_file(foreign)})
     with pytest.raises(ModelError, match="different channels"):
         OnnxSegmenter(foreign)
+
+
+def test_training_mixes_rendered_frames_and_labelled_photos(tiny, tmp_path):
+    """Photos train tomato against the rest (their peduncles are not labelled); a set too small to
+    hold a photo out is trained on and said not to be validated."""
+    import csv
+
+    from sim.train_seg import SegArgs, parse_sources, train_segmenter
+    from tests.test_photos import supervisely
+
+    d, _, _ = tiny
+    photos = supervisely(tmp_path / "photos", names=tuple(f"IMG_{i:04d}.jpg" for i in range(12)))
+    args = SegArgs(data=(f"synthetic:{d / 'frames'}", f"real:{photos}:supervisely"), run=str(tmp_path / "run"),
+                   epochs=1, steps_per_epoch=2, batch=4, width=4, threads=1, real_share=0.5)
+    run = train_segmenter(args)
+    row = next(csv.DictReader((run / "metrics.csv").open()))
+    assert any(k.startswith("real_photos") and k.endswith("_tomato_iou") for k in row)
+    card = json.loads((run / "args.json").read_text())
+    assert any(k.startswith("real:") for k in card["sets"])
+    for bad, why in (("photos:/x", "expected synthetic"), (f"real:{tmp_path / 'none'}", "does not exist")):
+        with pytest.raises(ValueError, match=why):
+            parse_sources((bad,))
+
+
+def test_ripeness_gates_what_the_localizer_picks():
+    """A fruit whose stage is not in `pick` is seen, counted, and never the target."""
+    from controller.perception import Localizer, NoTarget
+    from sim.camera import DEFAULT_EYE, DEFAULT_TARGET, CameraConfig, render
+    from sim.sampler import SceneSampler
+    from sim.world import HarvestWorld
+
+    with HarvestWorld() as w:
+        scene = SceneSampler(world=w).sample(1_000_000)
+        w.load_scene(scene)
+        cfg = CameraConfig(eye=DEFAULT_EYE, target=DEFAULT_TARGET)
+        f = render(w, cfg)
+    depth = np.clip(np.round(f.depth * 1000), 0, 65535).astype(np.uint16)
+    loc = Localizer(f.intrinsics, f.cam_to_robot)
+    ripe = np.where(f.mask == 1, 2, -1).astype(np.int8)
+    got = loc.locate(depth, f.mask, ripe, ("ripe",))
+    assert not isinstance(got, NoTarget) and got.details["ripeness"] == "ripe" and got.details["seen"] == {"ripe": 1}
+    green = np.where(f.mask == 1, 0, -1).astype(np.int8)
+    left = loc.locate(depth, f.mask, green, ("ripe",))
+    assert isinstance(left, NoTarget) and "no fruit ripe enough" in left.reason and left.seen == {"green": 1}
+    assert not isinstance(loc.locate(depth, f.mask, green, ("green", "ripe")), NoTarget)
