@@ -219,7 +219,7 @@ def segmentation_from_outputs(logits: np.ndarray, ripeness: np.ndarray, core: np
     fruits_small = describe_fruits(small_inst, ripeness)
     inst = cv2.resize(small_inst, (width, height), interpolation=cv2.INTER_NEAREST)
     full_tomato = mask == CLASS_TOMATO
-    if inst.shape != (height, width) or small_inst.max() == 0:
+    if small_inst.max() == 0:
         inst = np.zeros((height, width), np.int32)
     else:
         missing = full_tomato & (inst == 0)

@@ -87,12 +87,13 @@ def load_synthetic(root: Path, progress: bool = True) -> SegSet:
     size = working_size(INPUT_WIDTH * 2, INPUT_HEIGHT * 2)
     cache = root / f"cache-v2-{size[0]}x{size[1]}.npz"
     seeds = [int(f["seed"]) for f in frames]
+    if not seeds:
+        raise ValueError(f"{root} holds no frames")
     if cache.exists():
         d = np.load(cache, allow_pickle=False)
         if list(d["seeds"]) == seeds:
-            n = len(seeds)
             return SegSet(f"synthetic:{root}", False, list(d["images"]), list(d["depths"]), list(d["classes"]),
-                          list(d["ripeness"]), list(d["core"])) if n else _empty(root)
+                          list(d["ripeness"]), list(d["core"]))
     from tqdm import tqdm
 
     n = len(frames)
@@ -128,10 +129,6 @@ def load_synthetic(root: Path, progress: bool = True) -> SegSet:
         core[i] = core_target(inst)
     np.savez(cache, images=imgs, depths=depths, classes=classes, ripeness=ripe, core=core, seeds=np.array(seeds))
     return SegSet(f"synthetic:{root}", False, list(imgs), list(depths), list(classes), list(ripe), list(core))
-
-
-def _empty(root: Path) -> SegSet:
-    raise ValueError(f"{root} holds no frames")
 
 
 def load_real(root: Path, fmt: str | None, split: str, val_share: float) -> SegSet:
