@@ -384,7 +384,6 @@ def _read_coco(root: Path) -> PhotoSet:
     base = path.parent.parent if path.parent.name == "annotations" else path.parent
     by_image: dict[int, list] = {k: [] for k in images}
     problems: list[str] = []
-    bad: set[int] = set()
     for n, a in enumerate(anns):
         try:
             iid = int(a["image_id"])
@@ -417,7 +416,6 @@ def _read_coco(root: Path) -> PhotoSet:
                     raise ValueError(f"annotation {a.get('id')}: segmentation is neither polygons nor RLE")
             photos.append(LabelledPhoto(image, w, h, objs))
         except (ValueError, KeyError, TypeError) as exc:
-            bad.add(iid)
             problems.append(f"{path}: image {info.get('file_name', iid)}: {exc}")
     return PhotoSet(root, "coco", photos, problems, sorted(cats.values()))
 

@@ -220,21 +220,19 @@ class FrameRenderer:
             w.set_rgba(name, rgba)
             if rng.uniform() < 0.6:
                 w.set_texture(name, self._tex(rng), rgba)
-        b_kind, b_rgba = _branch_colour(rng)
-        w.set_rgba("branch", b_rgba)
+        w.set_rgba("branch", _branch_colour(rng)[1])
         for name in w.part_names("plant"):  # compound bodies of leaves, stems, pipes
             if rng.uniform() < 0.7:
                 w.set_rgba(name, _leaf_colour(rng))
 
     def _instance_table(self, frame: Frame, scene, ripeness: str) -> dict:
         """id → part, class and ripeness (fruits) of the frame's instance map."""
-        fruit_ripe = self.fruit_ripeness
         table = {}
         for k, name in frame.instance_names.items():
             if name == "branch":
                 table[str(k)] = {"part": name, "class": "branch"}
             else:
-                r = fruit_ripeness_default(name, scene, fruit_ripe, ripeness)
+                r = fruit_ripeness_default(name, scene, self.fruit_ripeness, ripeness)
                 table[str(k)] = {"part": name, "class": "tomato", "ripeness": r}
         return table
 
