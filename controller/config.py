@@ -119,6 +119,8 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
         "backend": Key(str, "socket", "socket (simulated camera server) or realsense", one_of("socket", "realsense")),
         "host": Key(str, "127.0.0.1", "camera server address (socket backend)", _host),
         "port": Key(int, 10100, "camera server port (socket backend)", PORT),
+        "timeout_s": Key(float, 2.0, "longest wait for one frame (socket backend), s; a camera silent this long is "
+                         "a failed look", rng(0.1, 30.0)),
         "extrinsic": Key(list, [[0, 0, 1, 0.15], [-1, 0, 0, 0], [0, -1, 0, 0.75], [0, 0, 0, 1]],
                          "camera→robot transform (m), measured by harvest calibrate; used by the realsense backend, "
                          "and by the socket backend when extrinsic_from is config", _matrix4),

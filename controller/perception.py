@@ -48,6 +48,10 @@ class PerceptionConfig:
     min_branch_points: int = 25
     min_range: float = 0.15  # m, depth window of the camera
     max_range: float = 2.0
+    #: m from the robot frame's origin (between the arm bases): a fruit farther out is out of both
+    #: arms' useful reach (a JAKA Zu 5 reaches 0.95 m from its base, 0.3 m to the side), e.g. on
+    #: the row behind, and is not a candidate
+    max_reach: float = 0.85
     ransac_iters: int = 200  # sphere hypotheses
     line_iters: int = 100  # branch-line hypotheses
     seed: int = 0
@@ -338,6 +342,10 @@ class Localizer:
                 and self._disk_consistent(f, tom_px, d)]
         if not good:
             return NoTarget("no tomato cluster fits a sphere of plausible radius")
+        near = [f for f in good if float(np.linalg.norm(f["center"])) <= cfg.max_reach]
+        if not near:
+            return NoTarget(f"no fruit within reach ({len(good)} seen farther than {cfg.max_reach:.2f} m)")
+        good = near
         seen: dict[str, int] = {}
         if ripeness is not None and ripeness.shape == mask.shape:
             for f in good:

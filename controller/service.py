@@ -90,7 +90,8 @@ def build(cfg: dict):
                                  heartbeat_timeout=c["heartbeat_timeout_s"])
     cam = cfg["camera"]
     extrinsic = np.array(cam["extrinsic"], dtype=float)
-    camera = (SocketCamera(cam["host"], cam["port"], cam_to_robot=extrinsic if cam["extrinsic_from"] == "config" else None)
+    camera = (SocketCamera(cam["host"], cam["port"], timeout=cam["timeout_s"],
+                           cam_to_robot=extrinsic if cam["extrinsic_from"] == "config" else None)
               if cam["backend"] == "socket" else RealSenseCamera(extrinsic))
     return policy, models, arms, grippers, camera, segment
 

@@ -33,20 +33,30 @@ from export.policy import OPSET, set_metadata
 from sim.train_seg import load_segmenter
 
 
-def export_segmenter(model: th.nn.Module, dst: Path, card: dict) -> dict:
-    """Write `dst` (.onnx) and its card `dst.json`; returns the card."""
+def export_segmenter(model: th.nn.Module, dst: Path, card: dict,
+                     calibration: list[tuple[np.ndarray, np.ndarray | None]] | None = None) -> dict:
+    """Write `dst` (.onnx) and its card `dst.json`; returns the card. With `calibration` frames
+    ((rgb, depth) pairs), the file is the 8-bit version of the network (export/quantize.py)."""
     model = model.eval()
     example = th.zeros(1, IN_CHANNELS, INPUT_HEIGHT, INPUT_WIDTH)
     dst.parent.mkdir(parents=True, exist_ok=True)
     h, w = th.export.Dim("h16", min=1, max=64), th.export.Dim("w16", min=1, max=64)
-    th.onnx.export(model, (example,), str(dst), input_names=["image"], output_names=list(OUTPUTS),
+    fp = segmenter_fingerprint()
+    if calibration:
+        card = {**card, "precision": "int8"}
+    float_path = dst.with_suffix(".float.onnx") if calibration else dst
+    th.onnx.export(model, (example,), str(float_path), input_names=["image"], output_names=list(OUTPUTS),
                    opset_version=OPSET, dynamo=True, external_data=False,
                    dynamic_shapes=({2: 16 * h, 3: 16 * w},))
-    m = onnx.load(str(dst))
-    fp = segmenter_fingerprint()
+    m = onnx.load(str(float_path))
     set_metadata(m, {FINGERPRINT_KEY: json.dumps(fp), CARD_KEY: json.dumps(card)})
     onnx.checker.check_model(m)
-    onnx.save(m, str(dst))
+    onnx.save(m, str(float_path))
+    if calibration:
+        from export.quantize import quantize_segmenter
+
+        card = {**card, "quantisation": quantize_segmenter(float_path, dst, calibration)}
+        float_path.unlink()
     card = {**card, "fingerprint": fp, "opset": OPSET, "sha256": sha256_file(dst)}
     return write_signed_card(card_path(dst), card)
 
@@ -120,10 +130,26 @@ def _data_card(args: dict) -> dict:
     return {"sources": sources, "real_photos": any(s["kind"] == "real" for s in sources)}
 
 
+def calibration_frames(photos: list[Path], n_rendered: int = 48, n_photos: int = 16):
+    """(rgb, depth) inputs for quantisation: rendered training frames of both tiers and photos from
+    the training side of each labelled folder (never the held-out side)."""
+    from controller.photos import read_photos, split_of
+    from sim.dataset import FrameRenderer
+
+    frames = []
+    for tier, n in (("greenhouse", n_rendered * 3 // 4), ("simple", n_rendered // 4)):
+        with FrameRenderer(tier) as r:
+            frames += [(f.rgb, f.depth) for f in (r.render(s).frame for s in range(1000, 1000 + n))]
+    for folder in photos:
+        train = [p for p in read_photos(folder).photos if split_of(p) == "train"]
+        frames += [(p.read_rgb(), None) for p in train[:n_photos]]
+    return frames
+
+
 def ship_segmenter(run: Path, checkpoint: str, out_dir: Path, eval_seeds: list[int], parity_frames: int = 60,
-                   tier: str = "greenhouse", photos: list[Path] | None = None) -> dict:
-    """Export the run's checkpoint, check parity, score it on `eval_seeds` of `tier` and on the
-    held-out side of each labelled photo folder in `photos`, and write the cards."""
+                   tier: str = "greenhouse", photos: list[Path] | None = None, int8: bool = False) -> dict:
+    """Export the run's checkpoint (8-bit with `int8`), check parity, score it on `eval_seeds` of
+    `tier` and on the held-out side of each labelled photo folder in `photos`, and write the cards."""
     from sim.dataset import FrameRenderer
     from sim.perception_eval import eval_segmenter
 
@@ -144,14 +170,15 @@ def ship_segmenter(run: Path, checkpoint: str, out_dir: Path, eval_seeds: list[i
     data = _data_card(args)
     out_dir.mkdir(parents=True, exist_ok=True)
     pt = out_dir / "segmenter.pt"
-    th.save({"model": model.state_dict(), "width": args["width"]}, pt)
-    card = {"name": "segmenter", "arch": f"UNetLite width {args['width']}, class, ripeness and fruit-core heads",
+    arch = getattr(model, "arch", "v1")
+    th.save({"model": model.state_dict(), "width": args["width"], "arch": arch}, pt)
+    card = {"name": "segmenter", "arch": f"UNetLite {arch} width {args['width']}, class, ripeness and fruit-core heads",
             "trained": trained, "data": data, "written": time.strftime("%Y-%m-%d %H:%M:%S")}
     if data["real_photos"]:
         card["licence"] = PHOTO_LICENCE
     write_signed_card(card_path(pt), {**card, "sha256": sha256_file(pt)})
     onnx_path = out_dir / "segmenter.onnx"
-    export_segmenter(model, onnx_path, card)
+    export_segmenter(model, onnx_path, card, calibration_frames(photos or []) if int8 else None)
     frames = []
     for t in ("simple", "greenhouse"):
         with FrameRenderer(t) as r:

@@ -1,4 +1,5 @@
-"""`harvest train | eval | compare | export | train-seg | eval-seg | eval-photos`: learning and scoring the models."""
+"""`harvest train | sweep | eval | compare | export | train-seg | eval-seg | eval-photos`: learning and scoring
+the models."""
 
 from __future__ import annotations
 
@@ -55,6 +56,8 @@ class ExportOptions:
     tier: str = option("greenhouse", "segmenter: the tier of those scenes; " + TIER_HELP, choices=TIERS)
     photos: str | None = option(None, "segmenter: labelled photo folders (comma-separated) whose held-out side is "
                                 "scored into the card")
+    int8: bool = option(False, "segmenter: ship the 8-bit network (static quantisation, calibrated on rendered "
+                        "training frames and the photos' training side)")
 
 
 @dataclass
@@ -79,6 +82,38 @@ class EvalPhotosOptions:
     split: str = option("all", "which photos: all, or the held-out val (or train) side of controller.photos.split_of",
                         choices=["all", "val", "train"])
     min_fruit_px: int = option(32, "fruits count when they show more than this squared (px)", min=1)
+
+
+@dataclass
+class SweepOptions:
+    config: str = option(None, "the sweep file (TOML: [sweep], [base], [grid], [recipes.NAME])", positional=True)
+    workers: int = option(2, "CPUs of the Ray instance started here (a cluster named by RAY_ADDRESS has its own)",
+                          min=1)
+    runs: str = option("runs", "the folder whose sweeps/<name>/ holds the trials")
+    dry_run: bool = option(False, "list the trials and what is already done, run nothing")
+
+
+def cmd_sweep(o: SweepOptions) -> int:
+    from sim.sweep import load_sweep
+
+    try:
+        sweep = load_sweep(o.config)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if o.dry_run:
+        from sim.sweep import trial_status
+
+        write_json({"sweep": sweep.name, "trials": trial_status(sweep, o.runs)}, None)
+        return 0
+    output_dir(str(Path(o.runs) / "sweeps" / sweep.name), "the sweep folder")
+    need_sim()
+    from sim.sweep import run_sweep
+
+    results = run_sweep(sweep, o.runs, o.workers, log=lambda m: print(m, file=sys.stderr, flush=True))
+    write_json({"sweep": sweep.name, "folder": str(Path(o.runs) / "sweeps" / sweep.name),
+                "trials": [{k: r.get(k) for k in ("trial", "status", "metrics", "error", "wall_s")} for r in results]},
+               None)
+    return 0 if all(r["status"] == "done" for r in results) else 1
 
 
 def run_training(module: str, function: str, args, folder: Path) -> int:
@@ -145,7 +180,7 @@ def cmd_export(o: ExportOptions) -> int:
 
         photos = [Path(p) for p in o.photos.split(",") if p] if o.photos else []
         try:
-            out = ship_segmenter(run, ckpt, Path(o.out), seed_list, tier=o.tier, photos=photos)
+            out = ship_segmenter(run, ckpt, Path(o.out), seed_list, tier=o.tier, photos=photos, int8=o.int8)
         except ValueError as exc:
             raise CliError(str(exc)) from None
         write_json(out, None)
@@ -245,6 +280,8 @@ def register(sub) -> None:
     p = sub.add_parser("train", help="train the SAC approach policy")
     add_options(p, TrainArgs)
     p.set_defaults(func=run_train)
+    command(sub, "sweep", "train and score many runs (seed x architecture x recipe) through Ray", SweepOptions,
+            cmd_sweep)
     command(sub, "eval", "evaluate a policy on held-out scenes", EvalOptions, cmd_eval)
     command(sub, "compare", "decoupled vs MLP policy vs RRT-Connect on the same scenes (JSON, Markdown, PNG)",
             CompareOptions, cmd_compare)

@@ -59,6 +59,11 @@ def start_rig(ports: list[int], channel: str, seeds: tuple[int, int], *extra: st
     return proc, json.loads(ready)
 
 
+#: the rig's camera renders each frame in software (about 1 s here, more on a loaded machine): the
+#: service waits for it longer than for a real camera's next frame
+CAMERA_TIMEOUT_S = 8.0
+
+
 def service_config(path: Path, ports: list[int], channel: str, policy: Path, records: Path,
                    segmenter: Path | None = None, idle_s: float = 0.5, hil_limits: bool = True,
                    stabilize: bool = True, camera_extra: str = "", extra: str = "",
@@ -86,6 +91,7 @@ command_port = {p[2]}
 state_port = {p[3]}
 [camera]
 port = {p[4]}
+timeout_s = {CAMERA_TIMEOUT_S}
 {camera_extra}[can]
 interface = "udp_multicast"
 channel = "{channel}"

@@ -33,8 +33,10 @@ def _show(world: HarvestWorld, scene: Scene | None) -> None:
 
 
 def _draw(world: HarvestWorld, cfg: CameraConfig, rng: np.random.Generator | None):
-    """Render `world`; with `rng`, the frame carries the camera's depth noise and colour effects."""
-    fr = render(world, cfg)
+    """Render `world`; with `rng`, the frame carries the camera's depth noise and colour effects.
+    The frame's truth mask (`--mask-source truth`) is an oracle of the scene's target truss: its
+    branch class is that truss's peduncle only."""
+    fr = render(world, cfg, peduncles="target")
     if rng is not None:
         fr.depth = noisy_depth(fr.depth, rng)
         fr.rgb = camera_colour(fr.rgb, rng)

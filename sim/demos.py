@@ -16,6 +16,57 @@ if TYPE_CHECKING:
     from sim.run_args import TrainArgs
 
 
+def training_seed_range(args: TrainArgs) -> tuple[int, int]:
+    """The scene seeds a run trains on: its pool, or the whole training range."""
+    return (0, args.scene_pool) if args.scene_pool else (0, VALIDATION_SEEDS[0])
+
+
+def training_env(args: TrainArgs, robust: bool) -> DualArmHarvestEnv:
+    """An environment of the run's tier over its training scenes (the pool from the scene cache,
+    sampled once), with or without the training randomisation."""
+    from sim.scenebank import load_or_sample
+
+    lo, hi = training_seed_range(args)
+    scenes = load_or_sample(list(range(lo, hi)), tier=args.tier, progress=True) if args.scene_pool else None
+    cfg = EnvConfig(layout=args.layout, tier=args.tier, seed_range=(lo, hi),
+                    robust=RobustConfig.training() if robust else RobustConfig())
+    return DualArmHarvestEnv(cfg, scenes=scenes)
+
+
+class PlanExpert:
+    """The scene's straight approach (`sampler.plan`: joint-space line from home to the pre-grasp,
+    then both TCPs along their approach lines) as an expert at any state: the step towards the
+    path's point `lookahead` steps past the nearest one (joint space), in action units, role order.
+    A scene without such a path (one certified by RRT-Connect) falls back to the IK hint."""
+
+    def __init__(self, env: DualArmHarvestEnv, lookahead: int = 2) -> None:
+        self.env, self.lookahead = env, lookahead
+        self.path = env.sampler.plan(env.scene)  # the scene stays loaded in the env's world
+        env.world.set_joints(env.q)
+        self._hint_idx = env.obs_builder.layout.hint_indices
+        self._k = 0
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        env = self.env
+        if self.path is None:
+            return np.asarray(obs, np.float32)[self._hint_idx]
+        # nearest point at or after the last one matched (the path does not double back)
+        window = self.path[self._k:]
+        self._k += int(np.argmin(np.abs(window - env.q).max(axis=1)))
+        target = self.path[min(self._k + self.lookahead, len(self.path) - 1)]
+        step = (target - env.q) / env.task.dq_max
+        step /= max(1.0, float(np.abs(step).max()))  # scaled as a whole: clipping a joint would bend the way
+        return env.obs_builder.to_role_order(step, env.tomato_arm).astype(np.float32)
+
+
+def expert_for(env: DualArmHarvestEnv, source: str):
+    """The demonstrator of the episode `env` has just reset: "hint" or "plan" (obs → action)."""
+    if source == "plan":
+        return PlanExpert(env)
+    hint_idx = env.obs_builder.layout.hint_indices
+    return lambda obs: np.asarray(obs, np.float32)[hint_idx]
+
+
 def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]:
     """Step an env along demonstrations and add the transitions to the replay buffer.
 
@@ -24,19 +75,14 @@ def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]
     """
     rng = np.random.default_rng(args.seed + 12345)
     pending: list[tuple] = []
-    envs = [DualArmHarvestEnv(EnvConfig(layout=args.layout)),
-            DualArmHarvestEnv(EnvConfig(layout=args.layout, robust=RobustConfig.training()))]
-    hint_idx = envs[0].obs_builder.layout.hint_indices
+    envs = [training_env(args, robust=False), training_env(args, robust=True)]
     for ep in range(n_episodes):
-        env = envs[ep % 2] if args.demo_source == "hint" else envs[0]
-        seed = int(rng.integers(0, VALIDATION_SEEDS[0]))
+        env = envs[ep % 2]
+        seed = int(rng.integers(*training_seed_range(args)))
         obs, _ = env.reset(seed=seed, options={"scene_seed": seed})
-        plan = iter(env.demo_actions()) if args.demo_source == "plan" else None
+        expert = expert_for(env, args.demo_source)
         for _ in range(env.task.max_steps):
-            a = next(plan, None) if plan is not None else np.asarray(obs)[hint_idx]
-            if a is None:
-                break
-            a = np.asarray(a, dtype=np.float32)
+            a = expert(obs)
             nobs, r, term, trunc, info = env.step(a)
             pending.append((obs, nobs, a, r, term))
             obs = nobs
@@ -49,26 +95,27 @@ def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]
 
 def dagger(model: SAC, args: TrainArgs, demos: list, log=print) -> list:
     """DAgger (Ross et al. 2011): run the cloned actor, label every state it visits with the expert's
-    action (the IK hint, already in the observation), add those pairs to the demonstrations, clone
-    again; repeat `dagger_rounds` times. The learner's own transitions go into the replay buffer too,
-    so the critic sees the states the actor reaches. Returns the grown demonstration list."""
+    action (`demo_source`: the IK hint, already in the observation, or the straight-approach plan),
+    add those pairs to the demonstrations, clone again; repeat `dagger_rounds` times. The learner's
+    own transitions go into the replay buffer too, so the critic sees the states the actor reaches.
+    Returns the grown demonstration list."""
     rng = np.random.default_rng(args.seed + 54321)
-    envs = [DualArmHarvestEnv(EnvConfig(layout=args.layout)),
-            DualArmHarvestEnv(EnvConfig(layout=args.layout, robust=RobustConfig.training()))]
-    hint_idx = envs[0].obs_builder.layout.hint_indices
+    envs = [training_env(args, robust=False), training_env(args, robust=True)]
     actor = model.policy.actor
     for rnd in range(args.dagger_rounds):
         pending, successes = [], 0
         for ep in range(args.dagger_episodes):
             env = envs[ep % 2]
-            seed = int(rng.integers(0, VALIDATION_SEEDS[0]))
+            seed = int(rng.integers(*training_seed_range(args)))
             obs, _ = env.reset(seed=seed, options={"scene_seed": seed})
+            expert = expert_for(env, args.demo_source)
             for _ in range(env.task.max_steps):
                 with th.no_grad():
                     a = actor.deterministic(th.as_tensor(obs[None], dtype=th.float32))[0].numpy()
+                label = expert(obs)  # before the step: the expert's action in the state the learner is in
                 nobs, r, term, trunc, info = env.step(a)
                 pending.append((obs, nobs, a, r, term))
-                demos.append((obs, nobs, np.asarray(obs)[hint_idx].astype(np.float32), r, term))
+                demos.append((obs, nobs, label, r, term))
                 obs = nobs
                 if term or trunc:
                     successes += int(bool(info.get("is_success")))

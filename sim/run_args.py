@@ -8,6 +8,7 @@ from dataclasses import dataclass, fields
 
 from controller.observation import LAYOUTS
 from controller.options import option
+from sim.scene import TIERS
 
 #: training recipes: a network size (`net`, sim.networks.PRESETS) and the settings that differ
 #: from TrainArgs' defaults. `shipped` reproduces models/policy-*.onnx (see their cards).
@@ -30,6 +31,9 @@ class TrainArgs:
     preset: str = option("cpu", "training recipe (network size and the settings below); "
                       "shipped = the recipe of the shipped policies", choices=tuple(RECIPES))
     layout: str = option("relative", "observation layout", choices=LAYOUTS)
+    tier: str = option("simple", "scene tier of the training and validation scenes", choices=TIERS)
+    scene_pool: int = option(0, "train on the first N training scenes of the tier, sampled once and kept on disk "
+                             "(0: any training seed; a greenhouse scene costs seconds to sample)", min=0)
     seed: int = option(0, "random seed of the run", min=0)
     steps: int = option(1_000_000, "SAC environment steps in total", min=1)
     resume: bool = option(False, "continue the run's latest checkpoint")
@@ -46,7 +50,8 @@ class TrainArgs:
     buffer_size: int = option(1_000_000, "replay buffer capacity (transitions)", min=1000)
     gradient_steps: int = option(1, "gradient steps per environment step", min=1)
     threads: int = option(1, "torch intra-op threads", min=1)
-    demo_source: str = option("hint", "demonstrations: the IK-hint expert or the sampler's IK path",
+    demo_source: str = option("hint", "the expert of the demonstrations and DAgger labels: the IK hint, or the "
+                              "scene's straight approach (the sampler's IK path, followed from any state)",
                            choices=("hint", "plan"))
     bc_steps: int = option(15_000, "behaviour-cloning updates of the actor before SAC (0: none)", min=0)
     critic_warmup: int = option(10_000, "environment steps with the actor frozen while the critic learns", min=0)
@@ -62,7 +67,8 @@ class TrainArgs:
 
     @property
     def run_name(self) -> str:
-        return f"{self.arch}-{self.preset}-{self.layout}-s{self.seed}"
+        tier = "" if self.tier == "simple" else f"-{self.tier}"
+        return f"{self.arch}-{self.preset}-{self.layout}{tier}-s{self.seed}"
 
     @property
     def net(self) -> str:
@@ -111,6 +117,8 @@ class SegArgs:
     crop: tuple[int, int] = (192, 224)  # h, w of the training crops (px at the working size)
     lr: float = option(3e-3, "peak learning rate", above=0.0)
     width: int = option(16, "channels of the first encoder stage", min=4)
+    arch: str = option("v2", "network layout: v2 projects before upsampling; v1 is the earlier layout",
+                       choices=("v1", "v2"))
     seed: int = option(0, "random seed", min=0)
     threads: int = option(2, "torch threads", min=1)
     resume: bool = option(False, "continue the run's latest checkpoint")

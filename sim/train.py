@@ -24,8 +24,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from controller.seeds import VALIDATION_SEEDS
 from sim.csvlog import append_row
-from sim.demos import behaviour_clone, dagger, fill_demos
-from sim.env import DualArmHarvestEnv, EnvConfig, RobustConfig
+from sim.demos import behaviour_clone, dagger, fill_demos, training_env
+from sim.env import DualArmHarvestEnv, EnvConfig
 from sim.evaluate import evaluate
 from sim.networks import StructuredSACPolicy
 from sim.run_args import RECIPES, TrainArgs
@@ -34,8 +34,7 @@ from sim.sacbc import WarmupSAC
 
 def _make_env(args: TrainArgs, rank: int):
     def thunk():
-        robust = RobustConfig.training() if args.robust else RobustConfig()
-        env = DualArmHarvestEnv(EnvConfig(layout=args.layout, robust=robust))
+        env = training_env(args, robust=args.robust)
         env.reset(seed=args.seed * 1000 + rank)
         return env
 
@@ -48,8 +47,11 @@ class TrainMonitor(BaseCallback):
     def __init__(self, args: TrainArgs, run_dir: Path, total: int) -> None:
         super().__init__()
         self.args, self.run_dir, self.total = args, run_dir, total
-        self.eval_env = DualArmHarvestEnv(EnvConfig(layout=args.layout))
         self.val_seeds = list(range(VALIDATION_SEEDS[0], VALIDATION_SEEDS[0] + args.eval_episodes))
+        from sim.scenebank import load_or_sample
+
+        scenes = load_or_sample(self.val_seeds, tier=args.tier, progress=True) if args.tier != "simple" else None
+        self.eval_env = DualArmHarvestEnv(EnvConfig(layout=args.layout, tier=args.tier), scenes=scenes)
         self.state_path = run_dir / "state.json"
         self.state = json.loads(self.state_path.read_text()) if self.state_path.exists() else {"best": -1.0, "wall_s": 0.0}
         self.t_start = time.time()
@@ -184,7 +186,8 @@ def train(args: TrainArgs) -> Path:
         _configure(model, args, venv)
         saved = json.loads((run_dir / "arch.json").read_text())
         recipe = saved.get("recipe", saved["preset"])
-        if saved["arch"] != args.arch or saved["layout"] != args.layout or recipe != args.preset:
+        if saved["arch"] != args.arch or saved["layout"] != args.layout or recipe != args.preset \
+                or saved.get("tier", "simple") != args.tier:
             raise ValueError(f"checkpoint in {run_dir} is {saved}, not {args.arch}/{args.preset}/{args.layout}")
         if (run_dir / "replay.pkl").exists():
             model.load_replay_buffer(run_dir / "replay.pkl")
@@ -207,7 +210,8 @@ def train(args: TrainArgs) -> Path:
         )
         _configure(model, args, venv)
         (run_dir / "arch.json").write_text(json.dumps(
-            {"arch": args.arch, "preset": args.net, "recipe": args.preset, "layout": args.layout, "seed": args.seed},
+            {"arch": args.arch, "preset": args.net, "recipe": args.preset, "layout": args.layout, "seed": args.seed,
+             "tier": args.tier},
             indent=2))
         (run_dir / "train_args.json").write_text(json.dumps(asdict(args), indent=2))
         if args.demos:

@@ -329,7 +329,7 @@ def train_segmenter(args: SegArgs) -> Path:
              ([(1 - (args.real_share if real_sets else 0)) / len(syn_sets)] * len(syn_sets) if syn_sets else [])
     ordered = real_sets + syn_sets
     shares = list(np.array(shares) / np.sum(shares))
-    model = UNetLite(args.width)
+    model = UNetLite(args.width, arch=args.arch)
     if args.init and not (args.resume and last.exists()):
         ck = th.load(args.init, weights_only=True, map_location="cpu")
         own = model.state_dict()
@@ -357,8 +357,9 @@ def train_segmenter(args: SegArgs) -> Path:
     start, best, wall0 = 0, -1.0, 0.0
     if args.resume and last.exists():
         ck = th.load(last, weights_only=False)
-        if ck["args"]["width"] != args.width:
-            raise ValueError(f"{last} is a width-{ck['args']['width']} segmenter, not {args.width}")
+        if ck["args"]["width"] != args.width or ck["args"].get("arch", "v1") != args.arch:
+            raise ValueError(f"{last} is a width-{ck['args']['width']} {ck['args'].get('arch', 'v1')} segmenter, "
+                             f"not width {args.width} {args.arch}")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
@@ -415,7 +416,8 @@ def train_segmenter(args: SegArgs) -> Path:
         syn_score = float(np.mean(score)) if score else -float(row["loss"])
         if syn_score > best:  # chosen on rendered validation frames only: the held-out photos stay unseen
             best = syn_score
-            th.save({"model": model.state_dict(), "width": args.width, "epoch": epoch + 1, "val": row}, run / "best.pt")
+            th.save({"model": model.state_dict(), "width": args.width, "arch": args.arch, "epoch": epoch + 1,
+                     "val": row}, run / "best.pt")
         tmp = run / "last.pt.tmp"
         th.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                  "epoch": epoch + 1, "best": best, "wall_s": wall, "rng": rng.bit_generator.state,
@@ -454,7 +456,8 @@ def load_segmenter(path: str | Path) -> th.nn.Module:
     if not isinstance(ck, dict) or "model" not in ck:
         raise ValueError(f"{path} is not a segmenter checkpoint")
     width = ck.get("width") or ck.get("args", {}).get("width", 16)
-    model = UNetLite(width)
+    arch = ck.get("arch") or ck.get("args", {}).get("arch", "v1")  # checkpoints that name no architecture are v1
+    model = UNetLite(width, arch=arch)
     try:
         model.load_state_dict(ck["model"])
     except RuntimeError as exc:

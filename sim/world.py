@@ -94,6 +94,7 @@ class HarvestWorld:
         self._bodies: dict[str, int] = {}
         self._names: dict[int, str] = {}
         self._link_names: dict[int, list[str]] = {}  # compound bodies: the part name of each link
+        self._peduncle_links: dict[int, list[int]] = {}  # compound bodies: links that are a peduncle
         self._scene_bodies: list[str] = []
         self._kinds: dict[str, str] = {}
         #: the tomato arm's tool may touch every fruit of the truss, not only the target (a whole
@@ -198,6 +199,7 @@ class HarvestWorld:
             name = f"plant.parts{k // MAX_LINKS}"
             self._add(name, body, "plant")
             self._link_names[body] = [f"plant.{o.name}" for o in chunk]
+            self._peduncle_links[body] = [i for i, o in enumerate(chunk) if o.kind == "peduncle"]
             self._scene_bodies.append(name)
 
     def _chain(self, points: list, radius: float, rgba) -> int:
@@ -271,6 +273,7 @@ class HarvestWorld:
             body = self._bodies.pop(name)
             self._names.pop(body)
             self._link_names.pop(body, None)
+            self._peduncle_links.pop(body, None)
             self._kinds.pop(name)
             self._p.removeBody(body)
         self._scene_bodies = []
@@ -399,8 +402,11 @@ class HarvestWorld:
     def render(self, view: list[float], proj: list[float], width: int, height: int,
                light_direction=(0.5, 0.3, 1.0), shadow: bool = True, light_color=None,
                ambient: float | None = None, diffuse: float | None = None,
-               specular: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               specular: float | None = None, peduncles: str = "all") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render RGB (h, w, 3) uint8, the raw depth buffer (h, w) and the class mask (h, w) uint8.
+
+        The branch class is every peduncle in view (`peduncles="all"`: a neighbouring plant's truss
+        looks like the target's, and is one) or only the scene's target truss (`"target"`).
 
         `light_color` (RGB 0-1) and the ambient/diffuse/specular coefficients default to PyBullet's."""
         p = self._p
@@ -410,16 +416,24 @@ class HarvestWorld:
         _, _, rgba, depth, seg = p.getCameraImage(
             width, height, viewMatrix=view, projectionMatrix=proj,
             renderer=pybullet.ER_TINY_RENDERER, lightDirection=list(light_direction),
-            shadow=int(shadow), **light,
+            shadow=int(shadow), flags=pybullet.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX, **light,
         )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]
         depth = np.asarray(depth, dtype=np.float64).reshape(height, width)
-        seg = np.asarray(seg, dtype=np.int64).reshape(height, width)
+        raw = np.asarray(seg, dtype=np.int64).reshape(height, width)
+        # object id in the low 24 bits, link index + 1 above them; -1 where nothing was hit
+        seg = np.where(raw >= 0, raw & ((1 << 24) - 1), -1)
+        link = np.where(raw >= 0, (raw >> 24) - 1, -2)
         mask = np.zeros((height, width), np.uint8)
         for name in self.part_names("fruit") + self.part_names("tomato"):
             mask[seg == self._bodies[name]] = CLASS_TOMATO
         if "branch" in self._bodies:
             mask[seg == self._bodies["branch"]] = CLASS_BRANCH
+        if peduncles not in ("all", "target"):
+            raise ValueError(f"peduncles must be 'all' or 'target', got {peduncles!r}")
+        for body, links in self._peduncle_links.items():
+            if links and peduncles == "all":
+                mask[(seg == body) & np.isin(link, links)] = CLASS_BRANCH
         self.last_seg = seg
         return rgb, depth, mask
 

@@ -138,6 +138,16 @@ def test_a_render_labels_every_fruit_and_the_peduncle(scene):
     seen = [k for k in fruit_ids if (frame.instances == k).any()]
     assert len(seen) >= 2, "a truss shows several fruits"
     assert np.all(frame.mask[np.isin(frame.instances, fruit_ids)] == CLASS_TOMATO)
+    # every peduncle in view is of the branch class, the neighbours' too; "target" keeps the target's
+    target = render(world, CameraConfig(), peduncles="target")
+    own = frame.instances == next(k for k, v in names.items() if v == "branch")
+    assert np.all(target.mask[own] == CLASS_BRANCH) and np.all(frame.mask[own] == CLASS_BRANCH)
+    others = (frame.mask == CLASS_BRANCH) & ~own
+    assert others.sum() > 50, "the neighbouring plants' peduncles are labelled"
+    assert not np.any(target.mask[others] == CLASS_BRANCH)
+    assert np.array_equal(frame.mask[~others], target.mask[~others]) and np.array_equal(frame.rgb, target.rgb)
+    with pytest.raises(ValueError, match="peduncles"):
+        render(world, CameraConfig(), peduncles="some")
     world.close()
 
 
@@ -208,8 +218,9 @@ def test_a_greenhouse_dataset_records_the_truss_and_keeps_to_its_tier(tmp_path):
 
 def test_the_localizer_takes_the_fruit_that_hangs_from_the_seen_peduncle():
     """Neighbouring plants show larger fruits than the target; the target is the highest fruit
-    hanging from the peduncle the mask shows (truth masks here: the choice, not the segmenter)."""
-    from controller.perception import Localizer, NoTarget
+    within reach hanging from a peduncle the mask shows (truth masks here, every peduncle in view:
+    the choice, not the segmenter). The row behind is out of reach: never a candidate."""
+    from controller.perception import Localizer, NoTarget, PerceptionConfig
     from sim.camera import CameraConfig, render
 
     scenes = load_or_sample([1_000_001, 1_000_002, 1_000_004], tier="greenhouse")
@@ -223,6 +234,8 @@ def test_the_localizer_takes_the_fruit_that_hangs_from_the_seen_peduncle():
             assert not isinstance(res, NoTarget), (s.seed, res)
             assert np.linalg.norm(res.tomato_center - np.array(s.tomato_center)) < 0.01, s.seed
             assert np.linalg.norm(res.branch_point - np.array(s.branch_point)) < 0.015, s.seed
+            short = Localizer(f.intrinsics, f.cam_to_robot, PerceptionConfig(max_reach=0.3)).locate(depth, f.mask)
+            assert isinstance(short, NoTarget) and "within reach" in short.reason
 
 
 def test_a_dataset_frame_labels_every_fruit_with_its_ripeness(tmp_path):

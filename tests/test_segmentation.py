@@ -91,7 +91,7 @@ def test_one_tiny_epoch_checkpoints_refuses_to_overwrite_and_resumes(tiny):
     assert before["epoch"] == 1
     with pytest.raises(ValueError, match="already holds a run"):
         train_segmenter(args)
-    with pytest.raises(ValueError, match="width-4 segmenter, not 8"):
+    with pytest.raises(ValueError, match="width-4 v2 segmenter, not width 8"):
         train_segmenter(SegArgs(**{**args.__dict__, "epochs": 2, "width": 8, "resume": True}))
     assert len((run / "metrics.csv").read_text().splitlines()) == 2, "a refused run wrote metrics"
     train_segmenter(SegArgs(**{**args.__dict__, "epochs": 2, "resume": True}))
@@ -217,3 +217,48 @@ def test_ripeness_gates_what_the_localizer_picks():
     left = loc.locate(depth, f.mask, green, ("ripe",))
     assert isinstance(left, NoTarget) and "no fruit ripe enough" in left.reason and left.seen == {"green": 1}
     assert not isinstance(loc.locate(depth, f.mask, green, ("green", "ripe")), NoTarget)
+
+
+def test_int8_export_keeps_the_metadata_and_the_classes(tiny, tmp_path):
+    """The 8-bit network opens through the same checked runtime and agrees with the float one."""
+    from export.segmenter import argmax_parity, export_segmenter
+    from sim.dataset import FrameRenderer
+    from sim.train_seg import load_segmenter
+
+    _, run, _ = tiny
+    model = load_segmenter(run / "best.pt")
+    with FrameRenderer() as r:
+        frames = [(f.rgb, f.depth) for f in (r.render(s).frame for s in (900_502, 900_503, 900_504))]
+    i8 = tmp_path / "i8.onnx"
+    card = export_segmenter(model, i8, {"trained": "test"}, calibration=frames[:2])
+    assert card["precision"] == "int8" and card["quantisation"]["calibration_frames"] == 2
+    ops = {n.op_type for n in onnx.load(str(i8)).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    seg = OnnxSegmenter(i8, threads=1)
+    assert seg.fingerprint["channels"] == ["R", "G", "B", "depth (optional)"]
+    par = argmax_parity(model, i8, frames[2:])  # against the float network in torch
+    assert par["argmax_agreement"] > 0.9, par
+    assert seg(frames[2][0], None).shape == (480, 640)  # colour alone, as for a photo
+    assert not (tmp_path / "i8.float.onnx").exists()
+
+
+def test_architectures_load_from_their_checkpoints(tmp_path):
+    import torch as th
+
+    from sim.segnet import UNetLite
+    from sim.train_seg import load_segmenter
+
+    x = th.randn(1, 4, 64, 96)
+    for arch in ("v1", "v2"):
+        th.manual_seed(0)
+        net = UNetLite(8, arch=arch).eval()
+        th.save({"model": net.state_dict(), "width": 8, **({"arch": arch} if arch == "v2" else {})},
+                tmp_path / f"{arch}.pt")  # an earlier (v1) checkpoint names no architecture
+        back = load_segmenter(tmp_path / f"{arch}.pt")
+        assert back.arch == arch
+        with th.inference_mode():
+            assert th.allclose(back(x)[0], net(x)[0])
+    with th.inference_mode():  # same weights, other layout: another function
+        assert not th.allclose(load_segmenter(tmp_path / "v1.pt")(x)[0], load_segmenter(tmp_path / "v2.pt")(x)[0])
+    with pytest.raises(ValueError, match="unknown segmenter architecture"):
+        UNetLite(8, arch="v3")

@@ -223,3 +223,44 @@ def test_train_command_validates_its_arguments(tmp_path, capsys):
         cli(capsys, "train", "--arch", "transformer", "--runs", str(tmp_path))
     assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err
     assert not any(tmp_path.iterdir()), "a refused command created a run folder"
+
+
+def test_the_plan_expert_takes_the_straight_way_in_even_off_it():
+    """The greenhouse scene's straight approach, followed from wherever the arms are: it succeeds
+    with the arm lagging its commands, and after a push off the path it steers back onto it."""
+    from sim.demos import PlanExpert, expert_for
+    from sim.env import DualArmHarvestEnv, EnvConfig, RobustConfig
+    from sim.scenebank import load_or_sample
+
+    scenes = load_or_sample([1_000_000], tier="greenhouse")
+    env = DualArmHarvestEnv(EnvConfig(tier="greenhouse", robust=RobustConfig.training()), scenes=scenes)
+    for push in (0, 12):
+        obs, _ = env.reset(seed=push, options={"scene_seed": 1_000_000})
+        expert = expert_for(env, "plan")
+        assert isinstance(expert, PlanExpert) and expert.path is not None
+        rng = np.random.default_rng(push)
+        for t in range(env.task.max_steps):
+            a = rng.uniform(-0.3, 0.3, 12) if t < push else expert(obs)
+            assert np.all(np.abs(a) <= 1.0 + 1e-6)
+            obs, _, term, trunc, info = env.step(a)
+            if term or trunc:
+                break
+        assert info["is_success"], f"push {push}: {info}"
+    env.close()
+
+
+def test_a_run_trains_on_a_pool_of_its_tier(tmp_path):
+    from sim.demos import training_env, training_seed_range
+    from sim.run_args import TrainArgs
+
+    a = TrainArgs(tier="greenhouse", scene_pool=2, seed=3)
+    assert a.run_name == "decoupled-cpu-relative-greenhouse-s3" and TrainArgs().run_name == "decoupled-cpu-relative-s0"
+    assert training_seed_range(a) == (0, 2) and training_seed_range(TrainArgs()) == (0, 900_000)
+    env = training_env(a, robust=False)
+    seen = set()
+    for k in range(6):
+        env.reset(seed=k)
+        seen.add(env.scene.seed)
+        assert env.scene.tier == "greenhouse"
+    assert seen <= {0, 1}
+    env.close()
