@@ -219,6 +219,7 @@ def test_ripeness_gates_what_the_localizer_picks():
     assert not isinstance(loc.locate(depth, f.mask, green, ("green", "ripe")), NoTarget)
 
 
+@pytest.mark.slow
 def test_int8_export_keeps_the_metadata_and_the_classes(tiny, tmp_path):
     """The 8-bit network opens through the same checked runtime and agrees with the float one."""
     from export.segmenter import argmax_parity, export_segmenter
