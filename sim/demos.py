@@ -43,13 +43,13 @@ class PlanExpert:
         self.env, self.lookahead = env, lookahead
         self.path = env.sampler.plan(env.scene)  # the scene stays loaded in the env's world
         env.world.set_joints(env.q)
-        self._hint_idx = env.obs_builder.layout.hint_indices
+        self._hint = hint_expert(env)
         self._k = 0
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         env = self.env
         if self.path is None:
-            return np.asarray(obs, np.float32)[self._hint_idx]
+            return self._hint(obs)
         # nearest point at or after the last one matched (the path does not double back)
         window = self.path[self._k:]
         self._k += int(np.argmin(np.abs(window - env.q).max(axis=1)))
@@ -59,12 +59,15 @@ class PlanExpert:
         return env.obs_builder.to_role_order(step, env.tomato_arm).astype(np.float32)
 
 
-def expert_for(env: DualArmHarvestEnv, source: str):
-    """The demonstrator of the episode `env` has just reset: "hint" or "plan" (obs → action)."""
-    if source == "plan":
-        return PlanExpert(env)
+def hint_expert(env: DualArmHarvestEnv):
+    """The IK-hint expert: the hint the observation carries (obs → action)."""
     hint_idx = env.obs_builder.layout.hint_indices
     return lambda obs: np.asarray(obs, np.float32)[hint_idx]
+
+
+def expert_for(env: DualArmHarvestEnv, source: str):
+    """The demonstrator of the episode `env` has just reset: "hint" or "plan" (obs → action)."""
+    return PlanExpert(env) if source == "plan" else hint_expert(env)
 
 
 def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]:

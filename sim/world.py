@@ -409,6 +409,8 @@ class HarvestWorld:
         looks like the target's, and is one) or only the scene's target truss (`"target"`).
 
         `light_color` (RGB 0-1) and the ambient/diffuse/specular coefficients default to PyBullet's."""
+        if peduncles not in ("all", "target"):
+            raise ValueError(f"peduncles must be 'all' or 'target', got {peduncles!r}")
         p = self._p
         light = {k: v for k, v in (("lightColor", None if light_color is None else list(light_color)),
                                    ("lightAmbientCoeff", ambient), ("lightDiffuseCoeff", diffuse),
@@ -429,8 +431,6 @@ class HarvestWorld:
             mask[seg == self._bodies[name]] = CLASS_TOMATO
         if "branch" in self._bodies:
             mask[seg == self._bodies["branch"]] = CLASS_BRANCH
-        if peduncles not in ("all", "target"):
-            raise ValueError(f"peduncles must be 'all' or 'target', got {peduncles!r}")
         for body, links in self._peduncle_links.items():
             if links and peduncles == "all":
                 mask[(seg == body) & np.isin(link, links)] = CLASS_BRANCH
