@@ -63,6 +63,9 @@ def test_sigkill_of_the_service_stops_the_arms_and_a_restart_needs_a_handshake(t
         proc.kill()
         proc.wait(timeout=10)
         assert wait_still(rig.emu.shared) <= 0.5
+        t_off = time.monotonic() + 2.0  # each arm's emulator notices its own closed link
+        while time.monotonic() < t_off and (rig.emu.left.servo or rig.emu.right.servo):
+            time.sleep(0.01)
         assert not rig.emu.left.servo and not rig.emu.right.servo  # link loss left servo mode
         # a new client that skips the handshake cannot move the arm
         q_before = rig.emu.shared.q.copy()
