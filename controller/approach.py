@@ -75,9 +75,11 @@ class ApproachController:
 
     def __init__(self, policy: Callable[[np.ndarray], np.ndarray], builder: ObservationBuilder,
                  tomato_center: np.ndarray, branch_point: np.ndarray, tomato_arm: str, q0: np.ndarray,
-                 limits: ApproachLimits, safety: SafetyLimits, period: float, held: str | None = None) -> None:
+                 limits: ApproachLimits, safety: SafetyLimits, period: float, held: str | None = None,
+                 tick: Callable[[], None] | None = None) -> None:
         """`held`: an arm ("left" or "right") that keeps still (it holds the truss between picks);
-        its target is wherever its TCP is at `q0`, and only the other arm moves."""
+        its target is wherever its TCP is at `q0`, and only the other arm moves. `tick()`: called
+        while the observation's slow set-up runs (`ObservationBuilder.prepare`), e.g. the watchdog."""
         self.policy, self.builder, self.limits = policy, builder, limits
         self.held = held
         if held is not None:
@@ -89,6 +91,7 @@ class ApproachController:
         self.tomato_center, self.branch_point = np.asarray(tomato_center, float), np.asarray(branch_point, float)
         self.tomato_arm = tomato_arm
         self.targets = {tomato_arm: self.tomato_center, other_arm(tomato_arm): self.branch_point}
+        builder.prepare(self.tomato_center, self.branch_point, tomato_arm, tick)  # slow IK now, not in a cycle
         self.guard = SafetyGuard(safety)
         self.guard.seed(q0)
         self.smoother = Smoother(q0, period=period)

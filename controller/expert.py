@@ -15,16 +15,22 @@ from controller.observation import ObservationBuilder, get_layout
 Policy = Callable[[np.ndarray], np.ndarray]  # observation (n,) float32 → role-ordered action (12,) in [-1, 1]
 
 
-def hint_policy(layout: str = "relative") -> Policy:
-    """The policy that follows the observation's IK hint (role order, action units)."""
-    idx = get_layout(layout).hint_indices
-    if not idx:
-        raise ValueError(f"observation layout {layout!r} carries no IK hint")
+class ScriptedPolicy:
+    """A scripted controller that follows one of the observation's hints; `layout` names the
+    observation it reads (as a loaded model's does)."""
 
-    def act(obs: np.ndarray) -> np.ndarray:
-        return np.asarray(obs)[idx]
+    def __init__(self, layout: str, source: str) -> None:
+        self.layout, self.source = layout, source
+        self._idx = get_layout(layout).expert_indices(source)
 
-    return act
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return np.asarray(obs)[self._idx]
+
+
+def hint_policy(layout: str = "relative", source: str = "hint") -> Policy:
+    """The policy that follows the observation's IK hint, or with `source="goal"` its goal hint
+    (`controller.pregrasp.GoalHint`), role order, action units."""
+    return ScriptedPolicy(layout, source)
 
 
 def close_in_action(builder: ObservationBuilder, q12: np.ndarray, targets: dict[str, np.ndarray],

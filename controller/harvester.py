@@ -397,7 +397,7 @@ class Harvester:
         q0, _, _ = self._joints()
         ctl = ApproachController(self.policy, self.builder, target.tomato_center, target.branch_point,
                                  att.tomato_arm, q0, self.cfg.approach, self.cfg.safety,
-                                 period=1.0 / self.cfg.rate_hz, held=held)
+                                 period=1.0 / self.cfg.rate_hz, held=held, tick=self.healthy)
         loop = RealtimeLoop(self.cfg.rate_hz)
         self.current_loop = loop
         path.append(q0.copy())

@@ -10,6 +10,10 @@ Two layouts exist:
 - ``relative`` (shipped): scaled joints, TCP position and approach vector, target-minus-TCP,
   distance, the orientation-error vector of each arm, elbow and wrist points for the collision
   part, and the role flag. Every value is O(1) in SI units.
+- ``goal``: ``relative`` plus, per arm, the goal hint (`controller.pregrasp.GoalHint`: the joint
+  step towards the arm's pre-grasp configuration, then the IK hint along the approach line) and
+  the joint gap still to cover to that pre-grasp (rad / π). Building the first observation of a
+  new target solves an IK problem (~0.2 s); `ObservationBuilder.prepare` does it ahead of time.
 
 Each layout names its three parts (tomato, branch, collision) as index lists for the
 task-decoupled network.
@@ -21,13 +25,15 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from controller.kinematics import DualArmKinematics, matrix_to_rpy
+from controller.pregrasp import GoalHint
 from controller.task import DEFAULT_TASK, TaskSpec, other_arm
 
-LAYOUTS = ("relative", "paper")
+LAYOUTS = ("relative", "paper", "goal")
 
 
 @dataclass(frozen=True)
@@ -49,6 +55,20 @@ class ObservationLayout:
         """Where the IK hint (both arms, role order, action units) sits in the observation."""
         return [i for i, n in enumerate(self.names) if ".ik_hint[" in n]
 
+    @property
+    def goal_hint_indices(self) -> list[int]:
+        """Where the goal hint (both arms, role order, action units) sits; empty if the layout has none."""
+        return [i for i, n in enumerate(self.names) if ".goal_hint[" in n]
+
+    def expert_indices(self, source: str) -> list[int]:
+        """The observation's scripted action for a demonstration `source`: "hint" or "goal"."""
+        idx = {"hint": self.hint_indices, "goal": self.goal_hint_indices}.get(source)
+        if idx is None:
+            raise ValueError(f"no scripted action named {source!r} in an observation (expected hint or goal)")
+        if not idx:
+            raise ValueError(f"observation layout {self.name!r} carries no {source} hint")
+        return idx
+
     def fingerprint(self) -> str:
         blob = json.dumps([self.name, self.names, self.tomato_part, self.branch_part, self.collision_part]).encode()
         return hashlib.sha256(blob).hexdigest()
@@ -58,7 +78,7 @@ def _vec(prefix: str, n: int) -> list[str]:
     return [f"{prefix}[{i}]" for i in range(n)]
 
 
-def _relative_layout() -> ObservationLayout:
+def _relative_layout(goal: bool = False) -> ObservationLayout:
     names: list[str] = []
     parts: dict[str, list[int]] = {"t": [], "b": [], "c": []}
 
@@ -78,10 +98,14 @@ def _relative_layout() -> ObservationLayout:
         add(role + "c", _vec(f"{role}.elbow", 3))
         add(role + "c", _vec(f"{role}.wrist", 3))
         add(role + "c", _vec(f"{role}.ik_hint", 6))
+        if goal:
+            add(role + "c", _vec(f"{role}.goal_hint", 6))
+            add(role + "c", [f"{role}.pregrasp_gap_over_pi"])
     add("tbc", ["role_left_is_tomato"])
     add("c", _vec("tomato", 3))
     add("c", _vec("branch", 3))
-    return ObservationLayout("relative", tuple(names), tuple(parts["t"]), tuple(parts["b"]), tuple(parts["c"]))
+    return ObservationLayout("goal" if goal else "relative", tuple(names), tuple(parts["t"]), tuple(parts["b"]),
+                             tuple(parts["c"]))
 
 
 def _paper_layout() -> ObservationLayout:
@@ -100,6 +124,8 @@ def get_layout(name: str) -> ObservationLayout:
         return _relative_layout()
     if name == "paper":
         return _paper_layout()
+    if name == "goal":
+        return _relative_layout(goal=True)
     raise ValueError(f"unknown observation layout {name!r}; expected one of {LAYOUTS}")
 
 
@@ -111,6 +137,15 @@ class ObservationBuilder:
         self.layout = get_layout(layout)
         self.kin = kin or DualArmKinematics()
         self.task = task
+        self.goal = GoalHint(self.kin, task.dq_max) if self.layout.goal_hint_indices else None
+
+    def prepare(self, tomato: np.ndarray, branch: np.ndarray, tomato_arm: str,
+                tick: Callable[[], None] | None = None) -> None:
+        """Do now the slow part of the first observation of these targets (the goal layout's IK);
+        `tick()` is called every ~0.1 s of it (a watchdog's keep-alive)."""
+        if self.goal is not None:
+            self.goal.prepare({tomato_arm: np.asarray(tomato, float), other_arm(tomato_arm): np.asarray(branch, float)},
+                              tick)
 
     def build(self, q12: np.ndarray, tomato: np.ndarray, branch: np.ndarray, tomato_arm: str) -> np.ndarray:
         """Observation (float32) for joints `q12` (model order) and targets, with `tomato_arm` role."""
@@ -146,6 +181,11 @@ class ObservationBuilder:
                 err = err / 0.05
             hint = self.ik_hint(arm, q[arm], target, frames=frames)
             out += [q[arm] / math.pi, tcp, approach, diff, [dist], err, frames[2, :3, 3], frames[4, :3, 3], hint]
+            if self.goal is not None:
+                tool = flange.copy()
+                tool[:3, 3] = tcp
+                step, gap = self.goal.step(arm, q[arm], tool, target, hint)
+                out += [step, [gap / math.pi]]
         out += [[1.0 if tomato_arm == "left" else -1.0], tomato, branch]
         return np.concatenate([np.ravel(v) for v in out]).astype(np.float32)
 

@@ -93,18 +93,26 @@ def parity(src: Path, onnx_path: Path, observations: np.ndarray) -> dict:
             "batch1_max_abs_diff": diff1}
 
 
-def random_observations(layout: str, n: int, seed: int = 0) -> np.ndarray:
-    """Observations of plausible scale: the features of random joints and targets."""
+def random_observations(layout: str, n: int, seed: int = 0, n_targets: int = 16) -> np.ndarray:
+    """Observations of plausible scale: the features of random joints and targets (`n_targets`
+    target pairs, each for a run of consecutive observations: a new target costs the `goal`
+    layout an IK solve)."""
     from controller.observation import ObservationBuilder
     from controller.robot_model import DEFAULT_MODEL
 
     rng = np.random.default_rng(seed)
     b = ObservationBuilder(layout)
     lo, hi = DEFAULT_MODEL.arm.lower, DEFAULT_MODEL.arm.upper
+    k = max(1, min(n, n_targets))
+    targets = []
+    for _ in range(k):
+        t = rng.uniform([0.3, -0.4, 0.0], [0.9, 0.4, 0.8])
+        targets.append((t, t + rng.normal(0, 0.1, 3), "left" if rng.uniform() < 0.5 else "right"))
     out = np.empty((n, b.layout.size), np.float32)
     for i in range(n):
+        t, br, arm = targets[i * k // n]
+        if i == 0 or i * k // n != (i - 1) * k // n:
+            b.prepare(t, br, arm)
         q = rng.uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi), (2, 6)).ravel()
-        t = rng.uniform([0.3, -0.4, 0.0], [0.9, 0.4, 0.8])
-        br = t + rng.normal(0, 0.1, 3)
-        out[i] = b.build(q, t, br, "left" if rng.uniform() < 0.5 else "right")
+        out[i] = b.build(q, t, br, arm)
     return out

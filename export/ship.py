@@ -38,6 +38,7 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
     state = json.loads((run_dir / "state.json").read_text())
     actor = TorchActorPolicy.from_checkpoint(run_dir / checkpoint)
     arch, preset, layout = arch_info["arch"], arch_info["preset"], arch_info["layout"]
+    tier = arch_info.get("tier", "simple")
     name = f"policy-{arch}"
     out_dir.mkdir(parents=True, exist_ok=True)
     pt = out_dir / f"{name}.pt"
@@ -62,6 +63,7 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
     from sim.run_args import train_command
 
     args_path = run_dir / "train_args.json"
+    train_args = json.loads(args_path.read_text()) if args_path.exists() else {}
     command = (train_command(json.loads(args_path.read_text())) if args_path.exists() else
                f"harvest train --arch {arch} --preset {preset} --layout {layout} --seed {arch_info['seed']} --steps {steps}")
     trained = {
@@ -74,15 +76,19 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
         "checkpoint": checkpoint,
         "validation_at_checkpoint": val,
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + ", 2 CPU cores, no GPU",
-        "algorithm": ("SAC (stable-baselines3 2.9.2) + behaviour-cloning regularisation (SAC+BC): IK-hint "
-                      "demonstrations in the replay buffer, BC initialisation, DAgger rounds, critic warm-up, then "
+        "algorithm": ("SAC (stable-baselines3 2.9.2) + behaviour-cloning regularisation (SAC+BC): "
+                      f"{train_args.get('demo_source', 'hint')} demonstrations in the replay buffer, BC "
+                      "initialisation, DAgger rounds, critic warm-up, then "
                       "SAC actor updates with the BC term; sensing/actuation randomisation (sim/env.py "
                       "RobustConfig.training). See docs/training.md."),
     }
-    data = {"training_scenes": f"seeds {TRAIN_SEEDS[0]:,}..{TRAIN_SEEDS[1] - 1:,}",
-            "validation_scenes": f"seeds {VALIDATION_SEEDS[0]:,}..{VALIDATION_SEEDS[0] + 49:,} (50, during training)",
-            "held_out_scenes": f"seeds {HELD_OUT[0]:,}..{HELD_OUT[0] + HELD_OUT[1] - 1:,}"}
     seeds = evaluate_seeds or list(range(HELD_OUT[0], HELD_OUT[0] + HELD_OUT[1]))
+    pool = train_args.get("scene_pool") or 0
+    data = {"tier": tier,
+            "training_scenes": f"seeds 0..{pool - 1:,} (a pool of {pool})" if pool else
+            f"seeds {TRAIN_SEEDS[0]:,}..{TRAIN_SEEDS[1] - 1:,}",
+            "validation_scenes": f"seeds {VALIDATION_SEEDS[0]:,}..{VALIDATION_SEEDS[0] + 49:,} (50, during training)",
+            "held_out_scenes": f"seeds {seeds[0]:,}..{seeds[-1]:,} ({len(seeds)})"}
     torch_pol = TorchActorPolicy(pt)
     recorded: list = []
 
@@ -93,7 +99,7 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
 
     metrics = {}
     for n in noises_mm:
-        res = evaluate(recording, seeds, layout=layout, target_noise=n / 1000.0, progress=True)
+        res = evaluate(recording, seeds, layout=layout, target_noise=n / 1000.0, progress=True, tier=tier)
         metrics[f"target_noise_{n:g}mm"] = _metrics_summary(res)
     card = {"name": name, "arch": arch, "preset": preset, "layout": layout, "trained": trained, "data": data,
             "metrics": metrics, "sha256": sha256_file(pt), "written": time.strftime("%Y-%m-%d %H:%M:%S")}
@@ -110,7 +116,7 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
     ort_pol = OnnxPolicy(onnx_path)
     onnx_metrics = {}
     for n in noises_mm[:1]:  # the ONNX file against its torch original at 0 mm
-        res = evaluate(ort_pol, seeds, layout=layout, target_noise=n / 1000.0, progress=True)
+        res = evaluate(ort_pol, seeds, layout=layout, target_noise=n / 1000.0, progress=True, tier=tier)
         onnx_metrics[f"target_noise_{n:g}mm"] = _metrics_summary(res)
     full = json.loads(onnx_path.with_suffix(".json").read_text())
     full["onnx_metrics"] = onnx_metrics

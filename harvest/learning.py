@@ -28,7 +28,7 @@ SEEDS_HELP = "START:COUNT scene seeds (START >= 1,000,000)"
 
 @dataclass
 class EvalOptions:
-    policy: str = option("decoupled", "decoupled | mlp | hint | PATH (.pt, .zip or .onnx)")
+    policy: str = option("decoupled", "decoupled | mlp | hint | goal-hint | rrt | rrt-constrained | PATH (.pt, .zip or .onnx)")
     seeds: str = option(HELD_OUT, SEEDS_HELP)
     tier: str = option("simple", TIER_HELP, choices=TIERS)
     json: str | None = option(None, "write the metrics here too")
@@ -141,13 +141,26 @@ def cmd_eval(o: EvalOptions) -> int:
     from sim.evaluate import evaluate
     from sim.policies import load_policy
 
-    try:
-        policy, layout, label = load_policy(o.policy)
-    except (ValueError, FileNotFoundError, ModelError) as exc:
-        raise CliError(str(exc)) from None
+    env = planner = None
+    if o.policy in ("rrt", "rrt-constrained"):
+        from sim.compare import PlannedReplay
+        from sim.env import DualArmHarvestEnv, EnvConfig
+        from sim.scenebank import load_or_sample
+
+        env = DualArmHarvestEnv(EnvConfig(tier=o.tier), scenes=load_or_sample(seed_list, progress=True, tier=o.tier))
+        policy = planner = PlannedReplay(env, constrained=o.policy == "rrt-constrained")
+        layout, label = "relative", f"{o.policy} (RRT-Connect, 5 s per scene, path replayed)"
+    else:
+        try:
+            policy, layout, label = load_policy(o.policy)
+        except (ValueError, FileNotFoundError, ModelError) as exc:
+            raise CliError(str(exc)) from None
     res = evaluate(policy, seed_list, layout=layout, target_noise=o.target_noise_mm / 1000.0, progress=True,
-                   close_in_radius=None if o.close_in_mm is None else o.close_in_mm / 1000.0, tier=o.tier)
+                   close_in_radius=None if o.close_in_mm is None else o.close_in_mm / 1000.0, tier=o.tier, env=env)
     res["policy"] = label
+    if planner is not None:
+        res["plan_status"] = planner.statuses
+        env.close()
     write_json(res, o.json)
     return 0
 

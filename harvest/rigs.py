@@ -28,7 +28,7 @@ class DemoOptions:
     start_seed: int = option(1_000_000, "first scene seed", min=0)
     out: str = option("out/demo", "report, records and picture go here")
     json: str | None = option(None, "write the report here (default OUT/report.json)")
-    policy: str = option("shipped", "shipped (models/policy-decoupled.onnx) | hint | PATH.onnx")
+    policy: str = option("shipped", "shipped (models/policy-decoupled.onnx) | hint | goal-hint | PATH.onnx")
     segmenter: str = option("shipped", "shipped (models/segmenter.onnx) | truth (the simulator's mask) | PATH.onnx")
 
 

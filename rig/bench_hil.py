@@ -246,7 +246,8 @@ def bench_hil(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | N
     report: dict = {"seeds": f"{seeds[0]}:{len(seeds)}", "policy": str(policy),
                     "segmenter": str(segmenter) if segmenter else "simulator mask", "stabilize": stabilize,
                     "tier": tier, "tracking": track, "conditions": {}}
-    ev = evaluate(OnnxPolicy(policy), seeds, progress=True, tier=tier)
+    onnx = OnnxPolicy(policy)
+    ev = evaluate(onnx, seeds, layout=onnx.layout, progress=True, tier=tier)
     report["eval_success_rate"] = ev["success_rate"]
     report["eval_failed_scenes"] = ev["failed_seeds"]
     for load in loads:

@@ -29,11 +29,14 @@ from sim.scenebank import load_or_sample
 
 
 def load_demo_policy(spec: str):
-    """`shipped` (models/policy-decoupled.onnx, checked), `hint` (the scripted baseline) or a path."""
+    """`shipped` (models/policy-decoupled.onnx, checked), `hint` / `goal-hint` (the scripted
+    baselines) or a path."""
     from controller.runtime import OnnxPolicy
 
     if spec == "hint":
         return hint_policy(), {"policy": "ik-hint scripted controller"}
+    if spec == "goal-hint":
+        return hint_policy("goal", "goal"), {"policy": "goal-hint scripted controller"}
     path = MODELS / "policy-decoupled.onnx" if spec == "shipped" else Path(spec)
     pol = OnnxPolicy(path)  # refuses a missing, corrupt or foreign model (ModelError)
     return pol, {"policy": str(path.name), "policy_sha256": pol.card.get("sha256")}

@@ -310,7 +310,7 @@ class SimulatedRig:
         self.world.tool_touches_truss = truss
         kind = TrussHarvester if truss else Harvester
         return kind(arms, grippers, camera, policy, Localizer, config=config or hil_harvest_config(),
-                    models=models, segment=segment)
+                    models=models, segment=segment, layout=getattr(policy, "layout", "relative"))
 
     def close(self) -> None:
         self._stop.set()

@@ -137,7 +137,7 @@ def physics_only(seeds: list[int], source: str = "greenhouse") -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m rig.truss_bench")
     ap.add_argument("--seeds", default="1000000:10", help="START:COUNT held-out scene seeds")
-    ap.add_argument("--policy", default="shipped", help="shipped | hint | PATH.onnx")
+    ap.add_argument("--policy", default="shipped", help="shipped | hint | goal-hint | PATH.onnx")
     ap.add_argument("--json", default=None, help="also write the result here")
     ap.add_argument("--physics-only", action="store_true", help="the pick in the truss physics alone (jaws at the "
                     "IK goal; no controller, no rig)")

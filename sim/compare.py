@@ -1,4 +1,4 @@
-"""`harvest compare`: the shipped DRL policies against RRT-Connect on the same scenes, in one run.
+"""`harvest compare`: the shipped DRL policies, the scripted controllers and RRT-Connect on the same scenes.
 
 Every method runs in the same environment (the ideal simulator, the policies' 300-step horizon,
 the same collision pairs and success definition), so the figures are comparable. Compute is the
@@ -20,7 +20,8 @@ from sim.env import DualArmHarvestEnv, EnvConfig
 from sim.evaluate import run_episode, summarise
 from sim.rrt import RRTConnectPlanner
 
-METHODS = ("decoupled", "mlp", "rrt", "rrt-constrained")
+METHODS = ("decoupled", "mlp", "hint", "goal-hint", "rrt", "rrt-constrained")
+POLICIES = ("decoupled", "mlp", "hint", "goal-hint")  # methods that act from the observation
 
 
 class PathReplay:
@@ -34,6 +35,25 @@ class PathReplay:
         a = self.actions[self.k] if self.k < len(self.actions) else np.zeros(12)
         self.k += 1
         return np.clip(a, -1.0, 1.0)
+
+
+class PlannedReplay:
+    """RRT-Connect as a policy (`harvest eval --policy rrt|rrt-constrained`): on an episode's first
+    step it plans the scene of `env` (that time counts as the episode's inference), then replays it."""
+
+    def __init__(self, env: DualArmHarvestEnv, constrained: bool, time_limit: float = 5.0) -> None:
+        self.env = env
+        self.planner = RRTConnectPlanner(env.sampler, env.task, time_limit=time_limit, constrained=constrained)
+        self._replay: PathReplay | None = None
+        self.statuses: dict[str, int] = {}
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        if self.env.steps == 0:  # a new episode
+            plan = self.planner.plan(self.env.scene)
+            self.env.world.set_joints(self.env.q)  # planning moved the world's arms
+            self.statuses[plan.status] = self.statuses.get(plan.status, 0) + 1
+            self._replay = PathReplay(self.env, plan.path)
+        return self._replay(obs)
 
 
 def _method_summary(records: list[dict], compute_ms: list[float], wall: float, extra: dict | None = None) -> dict:
@@ -50,11 +70,19 @@ def compare(seeds: list[int], rrt_time_limit: float = 5.0, methods=METHODS, prog
     """Run each method on every seed; returns (report, traces of the pictured seed)."""
     from tqdm import tqdm
 
+    from controller.expert import hint_policy
     from controller.runtime import OnnxPolicy
     from sim.scenebank import load_or_sample
 
     scenes = load_or_sample(seeds, progress=progress, tier=tier)
-    env = DualArmHarvestEnv(EnvConfig(layout="relative", tier=tier), scenes=scenes)
+    envs: dict[str, DualArmHarvestEnv] = {}
+
+    def env_for(layout: str) -> DualArmHarvestEnv:
+        """One environment per observation layout, over the same scenes."""
+        if layout not in envs:
+            envs[layout] = DualArmHarvestEnv(EnvConfig(layout=layout, tier=tier), scenes=scenes)
+        return envs[layout]
+
     picture_seed = seeds[0] if picture_seed is None else picture_seed
     report: dict = {"seeds": f"{seeds[0]}:{len(seeds)}", "episodes": len(seeds), "tier": tier, "methods": {},
                     "environment": "ideal simulator, 300-step horizon, Δmax 1°/step at 30 Hz, same success rule"}
@@ -64,11 +92,16 @@ def compare(seeds: list[int], rrt_time_limit: float = 5.0, methods=METHODS, prog
         t0 = time.perf_counter()
         if method in ("decoupled", "mlp"):
             policy = OnnxPolicy(MODELS / f"policy-{method}.onnx")
+            env = env_for(policy.layout)
+        elif method in ("hint", "goal-hint"):
+            policy = hint_policy("relative", "hint") if method == "hint" else hint_policy("goal", "goal")
+            env = env_for(policy.layout)
         else:
+            env = env_for("relative")
             planner = RRTConnectPlanner(env.sampler, env.task, time_limit=rrt_time_limit,
                                         constrained=(method == "rrt-constrained"))
         for seed in tqdm(seeds, desc=f"compare {method}", disable=not progress, mininterval=5):
-            if method in ("decoupled", "mlp"):
+            if method in POLICIES:
                 rec = run_episode(env, policy, seed)
                 compute.append(1000 * rec["inference_s"])
             else:
@@ -89,7 +122,8 @@ def compare(seeds: list[int], rrt_time_limit: float = 5.0, methods=METHODS, prog
                                   "success": rec["success"]}
         extra = {"plan_status": statuses, "rrt_time_limit_s": rrt_time_limit} if statuses else {}
         report["methods"][method] = _method_summary(records, compute, time.perf_counter() - t0, extra)
-    env.close()
+    for env in envs.values():
+        env.close()
     report["picture_seed"] = picture_seed
     return report, traces
 
@@ -118,7 +152,8 @@ def picture(report: dict, traces: dict, scene, path: Path) -> None:
 
     fig = plt.figure(figsize=(8, 6))
     ax = fig.add_subplot(1, 1, 1, projection="3d")
-    colours = {"decoupled": "tab:blue", "mlp": "tab:orange", "rrt": "tab:purple", "rrt-constrained": "tab:gray"}
+    colours = {"decoupled": "tab:blue", "mlp": "tab:orange", "hint": "tab:olive", "goal-hint": "tab:cyan",
+               "rrt": "tab:purple", "rrt-constrained": "tab:gray"}
     for method, tr in traces.items():
         for role, ls in (("tomato", "-"), ("branch", "--")):
             p = tr[role]

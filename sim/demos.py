@@ -59,15 +59,15 @@ class PlanExpert:
         return env.obs_builder.to_role_order(step, env.tomato_arm).astype(np.float32)
 
 
-def hint_expert(env: DualArmHarvestEnv):
-    """The IK-hint expert: the hint the observation carries (obs → action)."""
-    hint_idx = env.obs_builder.layout.hint_indices
-    return lambda obs: np.asarray(obs, np.float32)[hint_idx]
+def hint_expert(env: DualArmHarvestEnv, source: str = "hint"):
+    """A scripted expert the observation carries (obs → action): the IK hint, or the goal hint."""
+    idx = env.obs_builder.layout.expert_indices(source)
+    return lambda obs: np.asarray(obs, np.float32)[idx]
 
 
 def expert_for(env: DualArmHarvestEnv, source: str):
-    """The demonstrator of the episode `env` has just reset: "hint" or "plan" (obs → action)."""
-    return PlanExpert(env) if source == "plan" else hint_expert(env)
+    """The demonstrator of the episode `env` has just reset: "hint", "goal" or "plan" (obs → action)."""
+    return PlanExpert(env) if source == "plan" else hint_expert(env, source)
 
 
 def fill_demos(model: SAC, args: TrainArgs, n_episodes: int) -> tuple[int, list]:

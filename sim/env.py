@@ -105,6 +105,8 @@ class DualArmHarvestEnv(gym.Env):
         self._violating = {"tomato": False, "branch": False}
         self._metrics = self.measure(self.q)
         self.trace: list[dict] = [self._metrics]
+        seen = self.observed_targets()
+        self.obs_builder.prepare(seen["tomato"], seen["branch"], self.tomato_arm)  # a new approach
         return self._observe(), self._info(False, [])
 
     def step(self, action):

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from controller.reach import ik_seeds
 from controller.robot_model import DEFAULT_MODEL, DualArmModel
 from controller.task import DEFAULT_TASK, TaskSpec, assign_arms, other_arm
 from sim import plant as grow
@@ -146,7 +147,7 @@ class GreenhouseSampler(SceneSampler):
         per_arm = []
         for k, arm in enumerate(("left", "right")):
             q_home = home[6 * k: 6 * k + 6]
-            sol = self.kin.ik(arm, targets[arm], np.vstack([q_home, self._rng_seeds(q_home, arm)]),
+            sol = self.kin.ik(arm, targets[arm], ik_seeds(q_home, arm),
                               target_axis=approach[arm], iters=150)
             if not sol.ok.any():
                 return None

@@ -91,12 +91,21 @@ class TorchActorPolicy:
             return th.tanh(mean)[0].numpy()
 
 
+#: the scripted controllers by name: (observation layout, hint it follows, description)
+SCRIPTED = {
+    "hint": ("relative", "hint", "ik-hint scripted controller (follows the observation's ik_hint)"),
+    "goal-hint": ("goal", "goal", "goal-hint scripted controller (joint line to the pre-grasp, then the ik_hint)"),
+}
+
+
 def load_policy(spec: str) -> tuple[Callable[[np.ndarray], np.ndarray], str, str]:
-    """`decoupled`, `mlp`, `hint` (the scripted IK-hint controller), or a path to .pt / .zip / .onnx."""
-    if spec == "hint":
+    """`decoupled`, `mlp`, `hint` (the scripted IK-hint controller), `goal-hint` (the scripted
+    two-legged approach, controller.pregrasp), or a path to .pt / .zip / .onnx."""
+    if spec in SCRIPTED:
         from controller.expert import hint_policy
 
-        return hint_policy("relative"), "relative", "ik-hint scripted controller (follows the observation's ik_hint)"
+        layout, source, what = SCRIPTED[spec]
+        return hint_policy(layout, source), layout, what
     if spec in SHIPPED:
         path = MODELS / f"{SHIPPED[spec]}.pt"
         if not path.exists():

@@ -50,17 +50,18 @@ class TrainArgs:
     buffer_size: int = option(1_000_000, "replay buffer capacity (transitions)", min=1000)
     gradient_steps: int = option(1, "gradient steps per environment step", min=1)
     threads: int = option(1, "torch intra-op threads", min=1)
-    demo_source: str = option("hint", "the expert of the demonstrations and DAgger labels: the IK hint, or the "
-                              "scene's straight approach (the sampler's IK path, followed from any state)",
-                           choices=("hint", "plan"))
+    demo_source: str = option("hint", "the expert of the demonstrations and DAgger labels: the IK hint, the goal "
+                              "hint (--layout goal: joint line to the pre-grasp, then the IK hint), or the scene's "
+                              "straight approach (the sampler's IK path, followed from any state)",
+                           choices=("hint", "goal", "plan"))
     bc_steps: int = option(15_000, "behaviour-cloning updates of the actor before SAC (0: none)", min=0)
     critic_warmup: int = option(10_000, "environment steps with the actor frozen while the critic learns", min=0)
     ent_init: float = option(0.02, "initial entropy coefficient (auto-tuned afterwards)", min=0.0)
     bc_alpha: float = option(0.05, "weight of the |Q|-normalised SAC actor loss against the BC term", min=0.0)
     actor_lr: float | None = option(None, "actor learning rate after the critic warm-up (default: --learning-rate)",
                                  min=0.0)
-    bc_replay: bool = option(False, "SAC+BC: the BC term also on each SAC batch, labelled by the IK hint in its "
-                          "observations")
+    bc_replay: bool = option(False, "SAC+BC: the BC term also on each SAC batch, labelled by the scripted action in "
+                          "its observations (the goal hint with --demo-source goal, else the IK hint)")
     ent_fixed: float | None = option(None, "fixed entropy coefficient (default: auto-tuned from --ent-init)", min=0.0)
     dagger_rounds: int = option(0, "DAgger rounds after behaviour cloning (0: none)", min=0)
     dagger_episodes: int = option(100, "learner episodes per DAgger round", min=1)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.kinematics import DualArmKinematics
+from controller.reach import approach_vector, ik_seeds
 from controller.robot_model import DEFAULT_MODEL, DualArmModel
 from controller.task import DEFAULT_TASK, GRASP_ABOVE_TOMATO, TaskSpec, assign_arms, other_arm
 from sim.scene import Obstacle, Scene
@@ -106,7 +107,7 @@ class SceneSampler:
         for k, arm in enumerate(("left", "right")):
             a = approach[arm]
             q_home = home[6 * k: 6 * k + 6]
-            seeds = np.vstack([q_home, self._rng_seeds(q_home, arm)])
+            seeds = ik_seeds(q_home, arm)
             sol = kin.ik(arm, targets[arm], seeds, target_axis=a, iters=150)
             if not sol.ok.any():
                 return None
@@ -141,9 +142,6 @@ class SceneSampler:
         return q_pre, approach_cfgs
 
     # ------------------------------------------------------------------ internals
-    def _rng_seeds(self, q_home: np.ndarray, arm: str) -> np.ndarray:
-        r = np.random.default_rng(0 if arm == "left" else 1)  # fixed: scenes must not depend on the process
-        return q_home + r.normal(0.0, 0.6, (15, 6))
 
     def _interpolate(self, qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
         """Joint-space segment from qa to qb in steps of at most dq_max per joint."""
@@ -181,16 +179,8 @@ class SceneSampler:
         )
 
     def _approach(self, arm: str, target: np.ndarray, branch_axis: np.ndarray | None, pitch: float) -> np.ndarray:
-        """Approach vector: horizontal from the arm's base towards the target, tilted down by `pitch`;
-        for the branch, made perpendicular to the branch axis."""
-        base = np.array(self.model.mount(arm).xyz)
-        d = target - base
-        d[2] = 0.0
-        d /= np.linalg.norm(d)
-        a = d * math.cos(pitch) + np.array([0.0, 0.0, -math.sin(pitch)])
-        if branch_axis is not None:
-            a = a - np.dot(a, branch_axis) * branch_axis
-        return a / np.linalg.norm(a)
+        """Approach vector (`controller.pregrasp.approach_vector`), perpendicular to the branch axis."""
+        return approach_vector(self.model, arm, target, pitch, branch_axis)
 
     def _plant(self, rng: np.random.Generator, point: np.ndarray, tomato: np.ndarray) -> list[Obstacle]:
         ground = self.model.ground_z

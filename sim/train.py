@@ -166,7 +166,7 @@ def _configure(model: WarmupSAC, args: TrainArgs, venv) -> None:
     model.bc_alpha = args.bc_alpha
     model.actor_lr = args.actor_lr
     if args.bc_replay:
-        model.hint_idx = venv.envs[0].obs_builder.layout.hint_indices
+        model.hint_idx = venv.envs[0].obs_builder.layout.expert_indices("goal" if args.demo_source == "goal" else "hint")
 
 
 def train(args: TrainArgs) -> Path:
@@ -176,6 +176,8 @@ def train(args: TrainArgs) -> Path:
     t_run = time.time()
     if args.arch not in ("decoupled", "mlp"):
         raise ValueError(f"unknown architecture {args.arch!r}; expected decoupled or mlp")
+    if args.demo_source == "goal" and args.layout != "goal":
+        raise ValueError("--demo-source goal needs --layout goal (only that observation carries the goal hint)")
     th.set_num_threads(args.threads)
     run_dir = Path(args.runs) / args.run_name
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -53,7 +53,7 @@ def test_camera_that_sees_nothing(tmp_path):
 
 def test_demo_writes_its_report_and_picture(tmp_path):
     out = tmp_path / "demo"
-    r = subprocess.run([sys.executable, "-m", "harvest.cli", "demo", "--episodes", "1", "--policy", "hint",
+    r = subprocess.run([sys.executable, "-m", "harvest.cli", "demo", "--episodes", "1", "--policy", "goal-hint",
                         "--out", str(out)], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-2000:]
     rep = json.loads((out / "report.json").read_text())
@@ -62,3 +62,13 @@ def test_demo_writes_its_report_and_picture(tmp_path):
     assert rep["episodes"] == 1 and {"p50", "p99", "max"} <= set(rep["loop"]["wake_lateness_ms"])
     assert "missed_cycles" in rep["loop"] and rep["mask_source"].startswith("segmenter")
     assert (out / "harvest.png").stat().st_size > 10_000 and (out / "records.sqlite").exists()
+
+
+def test_eval_scores_the_constrained_planner_like_a_policy(tmp_path):
+    out = tmp_path / "rrt.json"
+    r = run("eval", "--policy", "rrt-constrained", "--seeds", "1000000:1", "--json", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["episodes"] == 1 and sum(res["plan_status"].values()) == 1
+    assert res["policy"].startswith("rrt-constrained")
+    assert res["inference_ms_per_episode"]["median"] > 1.0  # the planning time is its compute

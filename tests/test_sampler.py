@@ -74,3 +74,24 @@ def test_scene_is_the_same_in_another_process(sampler):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == sampler.sample(24).to_json()
+
+
+def test_the_scene_cache_reuses_the_scenes_it_holds_for_a_longer_range(tmp_path, monkeypatch, sampler):
+    from sim import scenebank
+
+    monkeypatch.setattr(scenebank, "CACHE", tmp_path)
+    first = scenebank.load_or_sample([1_000_000, 1_000_001], sampler=sampler)
+    drawn: list[int] = []
+
+    class Counting:
+        def sample(self, seed):
+            drawn.append(seed)
+            return sampler.sample(seed)
+
+    longer = scenebank.load_or_sample([1_000_000, 1_000_001, 1_000_002], sampler=Counting())
+    assert drawn == [1_000_002]  # only the scene no file held
+    assert [s.to_dict() for s in longer[:2]] == [s.to_dict() for s in first]
+    assert len(list(tmp_path.glob("scenes-1000000-3-*.json"))) == 1
+    (tmp_path / next(tmp_path.glob("scenes-1000000-2-*.json")).name).write_text("{broken")
+    again = scenebank.load_or_sample([1_000_000, 1_000_001, 1_000_002], sampler=Counting())
+    assert [s.seed for s in again] == [1_000_000, 1_000_001, 1_000_002] and drawn == [1_000_002]
