@@ -13,6 +13,7 @@ spends between ε and 10 cm from its target (the last 10 cm of its approach), to
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -106,7 +107,9 @@ class DualArmHarvestEnv(gym.Env):
         self._metrics = self.measure(self.q)
         self.trace: list[dict] = [self._metrics]
         seen = self.observed_targets()
+        t0 = time.perf_counter()
         self.obs_builder.prepare(seen["tomato"], seen["branch"], self.tomato_arm)  # a new approach
+        self.setup_s = time.perf_counter() - t0  # s, the observation's set-up (the goal layout's IK)
         return self._observe(), self._info(False, [])
 
     def step(self, action):

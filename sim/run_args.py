@@ -16,7 +16,8 @@ RECIPES: dict[str, dict] = {
     "cpu": {"net": "cpu"},
     "paper": {"net": "paper"},
     "shipped": {"net": "cpu", "steps": 30_000, "eval_every": 5_000, "dagger_rounds": 4, "actor_lr": 3e-5,
-                "ent_fixed": 0.005, "bc_replay": True},
+                "ent_fixed": 0.005, "bc_replay": True, "layout": "goal", "tier": "greenhouse", "scene_pool": 300,
+                "demo_source": "goal"},
 }
 ARCHS = ("decoupled", "mlp")
 

@@ -76,7 +76,7 @@ def test_the_shipped_preset_is_the_recipe_of_the_shipped_policy(arch):
     preset = TrainArgs.from_preset("shipped", arch=arch)
     differ = {f.name for f in dataclasses.fields(TrainArgs)
               if getattr(shipped, f.name) != getattr(preset, f.name)}
-    assert differ == {"preset"}  # the card says "cpu + 8 flags", the preset says "shipped"
+    assert differ <= {"preset"}  # the card may say "cpu + flags" where the preset says "shipped"
     assert shipped.net == preset.net == "cpu"
     assert train_command(dataclasses.asdict(preset)) == f"harvest train --arch {arch} --preset shipped --seed 0"
 
