@@ -4,13 +4,13 @@ Arms are ordered by *role* inside the policy: the tomato arm first, the branch a
 role flag says which physical arm holds which role. `to_model_order` maps a 12-D role-ordered
 joint delta back to the robot model's joint order (left 0-5, right 6-11).
 
-Two layouts exist:
+Three layouts exist:
 - ``paper``: the paper's 30 values, per arm (6 joints, TCP position, TCP Euler angles) plus the
   tomato and branch positions, role-ordered.
-- ``relative`` (shipped): scaled joints, TCP position and approach vector, target-minus-TCP,
+- ``relative`` (shipped until v11): scaled joints, TCP position and approach vector, target-minus-TCP,
   distance, the orientation-error vector of each arm, elbow and wrist points for the collision
   part, and the role flag. Every value is O(1) in SI units.
-- ``goal``: ``relative`` plus, per arm, the goal hint (`controller.pregrasp.GoalHint`: the joint
+- ``goal`` (shipped): ``relative`` plus, per arm, the goal hint (`controller.pregrasp.GoalHint`: the joint
   step towards the arm's pre-grasp configuration, then the IK hint along the approach line) and
   the joint gap still to cover to that pre-grasp (rad / π). Building the first observation of a
   new target solves an IK problem (~0.2 s); `ObservationBuilder.prepare` does it ahead of time.
