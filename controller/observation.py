@@ -182,9 +182,7 @@ class ObservationBuilder:
             hint = self.ik_hint(arm, q[arm], target, frames=frames)
             out += [q[arm] / math.pi, tcp, approach, diff, [dist], err, frames[2, :3, 3], frames[4, :3, 3], hint]
             if self.goal is not None:
-                tool = flange.copy()
-                tool[:3, 3] = tcp
-                step, gap = self.goal.step(arm, q[arm], tool, target, hint)
+                step, gap = self.goal.step(arm, q[arm], tcp, approach, target, hint)
                 out += [step, [gap / math.pi]]
         out += [[1.0 if tomato_arm == "left" else -1.0], tomato, branch]
         return np.concatenate([np.ravel(v) for v in out]).astype(np.float32)

@@ -93,16 +93,16 @@ class GoalHint:
             self._for.pop(arm, None)
             self.pregrasp(arm, t, tick)
 
-    def step(self, arm: str, q6: np.ndarray, tcp: np.ndarray, target: np.ndarray,
+    def step(self, arm: str, q6: np.ndarray, tcp: np.ndarray, approach: np.ndarray, target: np.ndarray,
              ik_hint: np.ndarray) -> tuple[np.ndarray, float]:
         """This arm's action (6,) in [-1, 1] and its remaining joint gap to the pre-grasp (rad, the
-        largest joint's; 0 once on the line). `tcp`: the arm's TCP frame (4, 4), robot frame."""
+        largest joint's; 0 once on the line). `tcp` (m) and `approach` (unit tool z): robot frame."""
         pre = self.pregrasp(arm, target)
         if pre is None:
             return ik_hint, 0.0
-        diff = np.asarray(target, float) - tcp[:3, 3]
+        diff = np.asarray(target, float) - tcp
         dist = float(np.linalg.norm(diff))
-        cos = float(np.dot(tcp[:3, 2], diff) / max(dist, 1e-9))
+        cos = float(np.dot(approach, diff) / max(dist, 1e-9))
         if dist <= self.near or (dist <= self.back + self.slack and cos >= math.cos(self.on_line)):
             return ik_hint, 0.0
         gap = pre.q - np.asarray(q6, float)

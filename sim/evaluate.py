@@ -42,7 +42,7 @@ def run_episode(env: DualArmHarvestEnv, policy: Policy, seed: int, target_noise:
     """One episode on scene `seed`; returns its per-episode record (with the controller's close-in
     after a success when `close_in_radius` (m) is given)."""
     obs, info = env.reset(seed=seed, options={"scene_seed": seed, "target_noise": target_noise})
-    done, steps, infer = False, 0, float(getattr(env, "setup_s", 0.0))  # the observation's set-up counts
+    done, steps, infer = False, 0, env.setup_s  # the observation's set-up counts
     while not done:
         t0 = time.perf_counter()
         action = policy(obs)

@@ -20,6 +20,12 @@ HOME = DEFAULT_MODEL.home_dual()
 TARGET = np.array([0.60, 0.10, 0.40])  # m, in front of the left arm
 
 
+def tcp_and_axis(q6: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The left arm's TCP position (m) and approach axis at `q6`."""
+    t = KIN.tcp("left", q6)
+    return t[:3, 3], t[:3, 2]
+
+
 def test_the_pregrasp_points_at_the_target_from_its_distance_back():
     pre = solve_pregrasp(KIN, "left", TARGET, back=0.10)
     assert pre is not None
@@ -37,7 +43,7 @@ def test_an_unreachable_target_has_no_pregrasp_and_the_hint_takes_over():
     assert solve_pregrasp(KIN, "left", far) is None
     g = GoalHint(KIN, DEFAULT_TASK.dq_max)
     hint = np.full(6, 0.5)
-    step, gap = g.step("left", HOME[:6], KIN.tcp("left", HOME[:6]), far, hint)
+    step, gap = g.step("left", HOME[:6], *tcp_and_axis(HOME[:6]), far, hint)
     assert np.array_equal(step, hint) and gap == 0.0
 
 
@@ -45,13 +51,13 @@ def test_the_goal_hint_heads_for_the_pregrasp_then_follows_the_ik_hint():
     g = GoalHint(KIN, DEFAULT_TASK.dq_max)
     hint = np.full(6, 0.25)
     q = HOME[:6]
-    step, gap = g.step("left", q, KIN.tcp("left", q), TARGET, hint)
+    step, gap = g.step("left", q, *tcp_and_axis(q), TARGET, hint)
     pre = g.pregrasp("left", TARGET)
     want = (pre.q - q) / np.abs(pre.q - q).max()  # the joint line, scaled as a whole
     assert np.allclose(step, want) and gap == pytest.approx(np.abs(pre.q - q).max())
     assert np.abs(step).max() == pytest.approx(1.0)
     # at the pre-grasp the tool is on the approach line: the IK hint from there
-    step, gap = g.step("left", pre.q, KIN.tcp("left", pre.q), TARGET, hint)
+    step, gap = g.step("left", pre.q, *tcp_and_axis(pre.q), TARGET, hint)
     assert np.array_equal(step, hint) and gap == 0.0
 
 
