@@ -63,10 +63,12 @@ class HarvestConfig:
     pick: tuple[str, ...] = ("ripe",)
     min_confidence: float = 0.2
     #: a whole truss (controller/truss_harvest.py; config `harvest.truss_*`): the order the fruits
-    #: are picked in ("top-down" | "nearest"), the most fruits one truss may give, and the joint
-    #: speed (rad/s, at most the arms' rating) of the ways back to the bin and home
+    #: are picked in ("top-down" | "nearest"), the most fruits one truss may give, how many later
+    #: fruits may fail (each left) before the truss ends, and the joint speed (rad/s, at most the
+    #: arms' rating) of the ways back to the bin and home
     truss_order: str = "top-down"
     truss_max_fruits: int = 8
+    truss_max_failures: int = 2
     return_speed: float = math.radians(90)
     rate_hz: float = DEFAULT_TASK.rate_hz
     realtime: bool = False
@@ -517,16 +519,20 @@ class Harvester:
 
         loop.run(cycle, max_cycles=int(self.cfg.timeouts[state_name] * self.cfg.rate_hz))
 
-    def _recover(self, path: list[np.ndarray]) -> str:
-        """After a failure: halt, open both grippers, and back out along the approach if the arms
-        allow. Returns what came of it: "home", "not moved" (nothing to undo), "stopped" (the
-        service is stopping) or "stuck: <why>" (the arms stay where they are)."""
+    def _halt(self) -> None:
+        """The first step of every recovery: RECOVER, and both arms stopped where they are."""
         self.state = "RECOVER"
         self.on_status("RECOVER")
         try:
             self.arms.stop()
         except DriverError:
             pass
+
+    def _recover(self, path: list[np.ndarray]) -> str:
+        """After a failure: halt, open both grippers, and back out along the approach if the arms
+        allow. Returns what came of it: "home", "not moved" (nothing to undo), "stopped" (the
+        service is stopping) or "stuck: <why>" (the arms stay where they are)."""
+        self._halt()
         if self.stop_requested:
             return "stopped"  # the service is stopping: everything halts where it is (no more motion)
         for g in ("tomato", "branch"):

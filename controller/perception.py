@@ -52,6 +52,10 @@ class PerceptionConfig:
     #: arms' useful reach (a JAKA Zu 5 reaches 0.95 m from its base, 0.3 m to the side), e.g. on
     #: the row behind, and is not a candidate
     max_reach: float = 0.85
+    #: m: the truss to harvest is the one in front of the robot (the platform stops before a
+    #: truss): of the fruits hanging from a peduncle, those within this much of the smallest
+    #: lateral offset from the robot's midplane (|y|) are on it, and the highest of them is picked
+    truss_lateral: float = 0.10
     ransac_iters: int = 200  # sphere hypotheses
     line_iters: int = 100  # branch-line hypotheses
     seed: int = 0
@@ -308,13 +312,16 @@ class Localizer:
         return RIPENESS[int(np.bincount(r, minlength=len(RIPENESS)).argmax())] if len(r) else None
 
     def _choose(self, fits: list[dict], pts_b: np.ndarray, cam: np.ndarray) -> dict:
-        """The fruit to pick: of those hanging from the seen peduncle (surface within
-        `attach_radius` of a peduncle point), the highest, which on a truss is the one nearest the
-        stem and the first to ripen; with none hanging from it, the best-seen fruit (most sphere
-        inliers, then the nearest)."""
+        """The fruit to pick: of those hanging from a seen peduncle (surface within
+        `attach_radius` of a peduncle point), on the truss in front of the robot (within
+        `truss_lateral` of the smallest lateral offset |y|; a neighbouring plant's truss beside it
+        may hang higher), the highest, which on a truss is the one nearest the stem and the first
+        to ripen; with none hanging from a peduncle, the best-seen fruit (most sphere inliers,
+        then the nearest)."""
         hanging = self._hanging(fits, pts_b)
         if hanging:
-            return max(hanging, key=lambda f: float(f["center"][2]))
+            front = min(abs(float(f["center"][1])) for f in hanging) + self.cfg.truss_lateral
+            return max((f for f in hanging if abs(float(f["center"][1])) <= front), key=lambda f: float(f["center"][2]))
         return max(fits, key=lambda f: (f["inliers"], -np.linalg.norm(f["center"] - cam)))
 
     def _fruits(self, depth: np.ndarray, mask: np.ndarray, ripeness: np.ndarray | None,
@@ -369,17 +376,21 @@ class Localizer:
 
     def locate_on(self, depth: np.ndarray, mask: np.ndarray, peduncle: np.ndarray, grasp: np.ndarray,
                   ripeness: np.ndarray | None = None, pick: Sequence[str] | None = None,
-                  order: str = "top-down", tool: np.ndarray | None = None) -> Target | NoTarget:
+                  order: str = "top-down", tool: np.ndarray | None = None, skip: Sequence[np.ndarray] = (),
+                  skip_radius: float = 0.03) -> Target | NoTarget:
         """The next fruit to pick from a truss already held: of the fruits hanging from `peduncle`
         (its points, m, robot frame, as seen before the hold) at a stage in `pick`, the highest
-        ("top-down") or the one nearest `tool` ("nearest", the tomato gripper's position, m). The
-        branch target is `grasp`, where the branch arm holds (m); the peduncle is not looked for
-        again (the branch gripper hides part of it)."""
+        ("top-down") or the one nearest `tool` ("nearest", the tomato gripper's position, m),
+        leaving those whose centre lies within `skip_radius` (m) of a point in `skip` (fruits
+        already tried). The branch target is `grasp`, where the branch arm holds (m); the peduncle
+        is not looked for again (the branch gripper hides part of it)."""
         found = self._fruits(depth, mask, ripeness, pick)
         if isinstance(found, NoTarget):
             return found
         good, seen, _, _ = found
         hanging = self._hanging(good, np.asarray(peduncle, float).reshape(-1, 3))
+        hanging = [f for f in hanging
+                   if all(float(np.linalg.norm(f["center"] - np.asarray(x, float))) > skip_radius for x in skip)]
         if not hanging:
             return NoTarget("no fruit to pick hangs from the held truss", seen=seen)
         if order == "nearest" and tool is not None:

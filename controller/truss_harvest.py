@@ -14,10 +14,12 @@ peduncle:
 
 The bin is at the tomato arm's home (clear of the camera's view; the single-fruit attempt drops
 there too): only the tomato arm goes there, at `return_speed`, and comes back. The branch arm's
-hold stays unchanged from the first pick to the last; a lost hold ends the truss. Any failure
-ends it too: both grippers open and both arms back out along their recorded paths
-(`Harvester._recover`), and the record says which fruits were picked before it. Every motion
-goes through the same safety guard and smoother.
+hold stays unchanged from the first pick to the last; a lost hold ends the truss. A later
+fruit that fails on its approach, pick or retreat is left: the tomato arm alone backs out to the
+bin, the hold stays, and the truss goes on with the next fruit (at most
+`truss_max_failures` fruits so left). Any other failure ends the truss: both grippers open and
+both arms back out along their recorded paths (`Harvester._recover`), and the record says which
+fruits were picked before it. Every motion goes through the same safety guard and smoother.
 """
 
 from __future__ import annotations
@@ -30,13 +32,20 @@ from typing import Callable
 import numpy as np
 
 from controller.controls import HOME_CAUSE
-from controller.harvester import Attempt, AttemptFailed, Harvester
+from controller.drivers import DriverError
+from controller.endeffectors.client import GripperError
+from controller.harvester import Attempt, AttemptFailed, Harvester, backout_path
 from controller.perception import NoTarget
 from controller.task import other_arm
 
 log = logging.getLogger("controller.harvester")
 
 ORDERS = ("top-down", "nearest")
+#: where a later fruit's failure leaves the truss going on (the tomato arm backs out alone); a
+#: failure elsewhere (the bin, a lost hold, a stop) ends the truss
+_GO_ON_AFTER = ("APPROACH", "PICK", "RETREAT")
+NEAR_PLANT_M = 0.12  # m: how far from the truss the ways back keep the approach's own pace
+SKIP_RADIUS = 0.03  # m: a fruit seen this near where an attempt failed is that fruit, and is left
 
 
 @dataclass
@@ -114,20 +123,22 @@ class TrussHarvester(Harvester):
         peduncle = target.details.get("peduncle_points", np.zeros((0, 3)))
         hold_point = np.asarray(target.branch_point, float)
         end = ("done", "no fruit left to pick")
-        for k in range(2, self.cfg.truss_max_fruits + 1):
+        skip: list[np.ndarray] = []  # m: where fruits were tried and left (a failed attempt)
+        left = 0  # later fruits that failed
+        while res.picked < self.cfg.truss_max_fruits:
             if self.stop_requested:
                 end = ("stopped", "stop requested")
                 break
             if self.home_requested or self.pause_requested():
                 end = ("stopped", HOME_CAUSE if self.home_requested else "paused by the operator")
                 break
-            att = Attempt(scene_id=f"{truss_id}/{k}", models=self.models, tomato_arm=tomato_arm,
+            att = Attempt(scene_id=f"{truss_id}/{len(res.fruits) + 1}", models=self.models, tomato_arm=tomato_arm,
                           phases={"truss_id": truss_id})
             path: list[np.ndarray] = []
             try:
                 q, _, _ = self._joints()
                 tool = self.kin.tcp(tomato_arm, _half(q, tomato_arm))[:3, 3]
-                nxt = self._perceive_next(att, peduncle, hold_point, order, tool)
+                nxt = self._perceive_next(att, peduncle, hold_point, order, tool, skip)
                 if nxt is None:
                     res.seen_last = dict(att.phases.get("fruits_seen", {}))
                     break  # nothing left to pick: this look is not an attempt
@@ -142,6 +153,16 @@ class TrussHarvester(Harvester):
                 if att not in res.fruits:
                     res.fruits.append(att)
                 self._failed(att, exc)
+                left += 1
+                if exc.state in _GO_ON_AFTER and left <= self.cfg.truss_max_failures and \
+                        not (self.stop_requested or self.home_requested):
+                    # this fruit is left: the tomato arm alone backs out, the hold stays, and the
+                    # truss goes on with the next fruit
+                    att.phases["recovery"] = self._recover_tomato_arm(path, tomato_arm)
+                    if att.phases["recovery"] == "bin" and self._still_holding():
+                        if att.target:
+                            skip.append(np.asarray(att.target["tomato_center"], float))
+                        continue
                 res.recovery = att.phases["recovery"] = self._recover(
                     self._way_back(branch_path, path, tomato_arm))
                 return self._end(res, "failed", f"{exc.state}: {exc.cause}", t_start)
@@ -181,15 +202,17 @@ class TrussHarvester(Harvester):
         return res
 
     def _perceive_next(self, att: Attempt, peduncle: np.ndarray, hold_point: np.ndarray, order: str,
-                       tool: np.ndarray):
-        """The next fruit on the held truss, or None when none is left to pick."""
+                       tool: np.ndarray, skip: list[np.ndarray] = ()):
+        """The next fruit on the held truss, or None when none is left to pick; fruits within
+        `SKIP_RADIUS` of a point in `skip` (m, where earlier attempts failed) are left."""
         t0 = self._enter("PERCEIVE", att)
         deadline = time.monotonic() + self.cfg.timeouts["PERCEIVE"]
         frame, mask, ripeness = self._look(att, deadline)
         localizer = self.localizer_factory(frame.intrinsics, frame.cam_to_robot)
         pick = tuple(self.cfg.pick) if ripeness is not None else None
         result = self._bounded(lambda: localizer.locate_on(frame.depth_mm, mask, peduncle, hold_point, ripeness,
-                                                           pick, order=order, tool=tool), deadline)
+                                                           pick, order=order, tool=tool, skip=skip,
+                                                           skip_radius=SKIP_RADIUS), deadline)
         seen = result.seen if isinstance(result, NoTarget) else result.details.get("seen", {})
         if seen:
             att.phases["fruits_seen"] = dict(seen)
@@ -203,6 +226,38 @@ class TrussHarvester(Harvester):
             att.target["ripeness"] = result.details["ripeness"]
         self._perceived_at = frame.stamp
         return result
+
+    def _still_holding(self) -> bool:
+        """The branch gripper still holds the peduncle (always True when it is not to hold it)."""
+        try:
+            self._check_holding()
+        except (AttemptFailed, GripperError):
+            return False
+        return True
+
+    def _recover_tomato_arm(self, path: list[np.ndarray], tomato_arm: str) -> str:
+        """After a failed fruit of a held truss: halt, open the tomato gripper only, clear a
+        protective stop, and back the tomato arm alone out along its `path` to the bin (the
+        branch arm keeps still where it holds). Returns "bin" or "stuck: <why>"."""
+        self._halt()
+        try:
+            self.grippers.open("tomato", timeout=1.5)
+        except GripperError:
+            pass
+        t_end = time.monotonic() + self.cfg.recover_pause_s
+        while time.monotonic() < t_end:
+            self.healthy()
+            time.sleep(0.05)
+        try:
+            self.prepare()  # a protective stop (a contact) is cleared; a fresh servo handshake
+            q, _, _ = self._joints()
+            still = _half(q, other_arm(tomato_arm))
+            back = [_joined(_half(p, tomato_arm), tomato_arm, still) for p in reversed(backout_path(path, q))]
+            self._follow(back or [q], "BIN", speed=self.cfg.return_speed)
+        except (AttemptFailed, DriverError) as exc:
+            log.warning("the tomato arm could not back out alone: %s", exc)
+            return f"stuck: {exc}"
+        return "bin"
 
     def _check_holding(self) -> None:
         """The branch gripper still holds the peduncle (when it is to hold it)."""
@@ -228,9 +283,23 @@ class TrussHarvester(Harvester):
         self._check_fruit_in_hand("RETREAT")
         self._leave("RETREAT", t0, att)
         t0 = self._enter("BIN", att)
-        self._follow(back[self.cfg.retreat_steps:] or back[-1:], "BIN", speed=self.cfg.return_speed)
+        self._walk_back(back[self.cfg.retreat_steps:] or back[-1:], "BIN", arm)
         self._gripper(lambda: self.grippers.open("tomato"))  # the fruit drops into the bin
         self._leave("BIN", t0, att)
+
+    def _walk_back(self, points: list[np.ndarray], state_name: str, arm: str) -> None:
+        """Walk recorded joint `points` back: at the approach's own pace while `arm`'s TCP is within
+        `NEAR_PLANT_M` of where it starts (among the leaves around the truss, where a faster walk
+        cuts the recorded path's corners and brushes them), then at `cfg.return_speed`."""
+        if not points:
+            return
+        start = self.kin.tcp(arm, _half(points[0], arm))[:3, 3]
+        near = 0
+        while near < len(points) and \
+                float(np.linalg.norm(self.kin.tcp(arm, _half(points[near], arm))[:3, 3] - start)) < NEAR_PLANT_M:
+            near += 1
+        self._follow(points[:near], state_name)
+        self._follow(points[max(near - 1, 0):], state_name, speed=self.cfg.return_speed)
 
     def _release_and_home(self, res: TrussHarvest, branch_path: list[np.ndarray]) -> None:
         """The truss is done: RELEASE the peduncle, and the branch arm goes HOME."""
@@ -245,5 +314,5 @@ class TrussHarvester(Harvester):
         back = [_joined(_half(p, branch_arm), branch_arm, here) for p in reversed(branch_path)]
         self.state = "HOME"
         self.on_status("HOME")
-        self._follow(back, "HOME", speed=self.cfg.return_speed)
+        self._walk_back(back, "HOME", branch_arm)
         res.home_s = round(time.monotonic() - t0, 4)

@@ -30,6 +30,8 @@ class DemoOptions:
     json: str | None = option(None, "write the report here (default OUT/report.json)")
     policy: str = option("shipped", "shipped (models/policy-decoupled.onnx) | hint | goal-hint | PATH.onnx")
     segmenter: str = option("shipped", "shipped (models/segmenter.onnx) | truth (the simulator's mask) | PATH.onnx")
+    mode: str = option("truss", "truss: every ripe fruit of a greenhouse truss a scene | fruit: one fruit a "
+                       "simple scene", choices=("truss", "fruit"))
 
 
 @dataclass
@@ -81,7 +83,7 @@ def cmd_demo(o: DemoOptions) -> int:
         with fresh_output(out):
             try:
                 report = run_demo(episodes=o.episodes, out=out, start_seed=o.start_seed, policy=o.policy,
-                                  segmenter=o.segmenter)
+                                  segmenter=o.segmenter, mode=o.mode)
             except ModelError as exc:
                 raise CliError(str(exc)) from None
     except ValueError as exc:

@@ -45,6 +45,14 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
     ripe = sum(t.get("ripe", 0) for t in tallies)
     picked = sum(t.get("ripe_picked", 0) for t in tallies)
     per_fruit = [s["s"] / t["ripe_picked"] for s, t in zip(scenes, tallies) if t.get("ripe_picked")]
+    # the same less what the looks waited for the simulated camera's render (one frame period on
+    # the robot): the service's trusses in the scenes' order, each with its attempts' frame waits
+    waits = {}
+    for a in attempts:
+        waits[a.get("truss_id")] = waits.get(a.get("truss_id"), 0.0) + (a.get("phases") or {}).get("frame_ms", 0) / 1e3
+    no_render = [(s["s"] - waits.get(tr["truss_id"], 0.0)) / t["ripe_picked"]
+                 for s, t, tr in zip(scenes, tallies, trusses) if t.get("ripe_picked")] \
+        if len(trusses) == len(scenes) else []
     fruit_cycle = [sum(a["timings"].values()) for a in attempts if a["outcome"] == "success"]
     report = {
         "seeds": f"{seeds[0]}:{len(seeds)}", "tier": tier, "order": order, "stabilize": stabilize,
@@ -55,6 +63,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
         "pick_rate": picked / ripe if ripe else None,
         "unripe_picked": sum(t.get("unripe_picked", 0) for t in tallies),
         "seconds_per_fruit": _percentiles(per_fruit),
+        "seconds_per_fruit_less_render_wait": _percentiles(no_render),
         "damaged_or_dropped": sum(t.get("dropped", 0) for t in tallies),
         "trusses_with_a_pick": sum(1 for t in tallies if t.get("ripe_picked")),
         "scenes_timed_out": sum(s["timed_out"] for s in scenes),

@@ -74,16 +74,26 @@ def start_dashboard(out: Path) -> tuple[subprocess.Popen | None, str]:
     return proc, f"dashboard: http://127.0.0.1:{port}/ (controls token: {token})"
 
 
+MODES = ("truss", "fruit")
+
+
 def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str = "shipped",
-             segmenter: str = "shipped") -> dict:
+             segmenter: str = "shipped", mode: str = "truss") -> dict:
+    """`mode` "truss": one greenhouse truss a scene, every ripe fruit of it (truss physics,
+    `TrussHarvester`); "fruit": one fruit a `simple` scene (`Harvester`)."""
     from tqdm import tqdm
+
+    if mode not in MODES:
+        raise ValueError(f"--mode: {mode!r} is not one of {', '.join(MODES)}")
+    truss = mode == "truss"
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out.mkdir(parents=True, exist_ok=True)
     pol, models = load_demo_policy(policy)
     seg, seg_info = load_demo_segmenter(segmenter)
     models.update(seg_info)
-    scenes = load_or_sample(list(range(start_seed, start_seed + episodes)), progress=True)
+    scenes = load_or_sample(list(range(start_seed, start_seed + episodes)), tier="greenhouse" if truss else "simple",
+                            progress=True)
     from controller.controls import ControlChannel, ServiceControls
     from controller.records import RecordStore
     from controller.status import LiveStatus, attach
@@ -96,7 +106,7 @@ def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str 
     t0 = time.perf_counter()
     live = controls = None
     try:
-        harvester = rig.connect_controller(pol, models=models, segment=seg)
+        harvester = rig.connect_controller(pol, models=models, segment=seg, truss=truss)
         controls = ServiceControls(ControlChannel(out / "live" / "controls.sqlite")).start()
         controls.harvester = harvester
         live = LiveStatus(out / "live", arms=rig._controller[0], controls=controls).start()
@@ -114,6 +124,17 @@ def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str 
             harvester.home_requested = False
             rig.load(scene)
             time.sleep(0.1)  # let the feeds report the new pose
+            if truss:
+                res = harvester.harvest_truss(f"truss-{scene.seed}")
+                for a in res.fruits:
+                    live.attempt_finished(a)
+                store.add_truss({**res.__dict__, "fruits": [dict(a.__dict__) for a in res.fruits]})
+                rec = score_truss(rig, res)
+                records.append(rec)
+                if not pictured and (rec["truss"]["picked"] or k == episodes - 1):
+                    _picture_truss(rig, scene, res, out / "harvest.png", rec)
+                    pictured = True
+                continue
             att = harvester.harvest(f"scene-{scene.seed}")
             live.attempt_finished(att)
             rec = score(rig, att)
@@ -133,12 +154,101 @@ def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str 
             dashboard.wait(timeout=10)
             print(f"dashboard stopped with the demo; to look at its records again: harvest dashboard --records "
                   f"{out / 'records.sqlite'} --status-dir {out / 'live'}", file=sys.stderr)
-    report = summarise_hil(records, time.perf_counter() - t0)
+    report = summarise_trusses(records, time.perf_counter() - t0) if truss else \
+        summarise_hil(records, time.perf_counter() - t0)
     report.update(models)
+    report["mode"] = mode
     report["scenes"] = f"{start_seed}:{episodes}"
     report["dashboard"] = line
     (out / "episodes.json").write_text(json.dumps(records, indent=1, default=str))
     return report
+
+
+def score_truss(rig: SimulatedRig, res) -> dict:
+    """One truss as the rig saw it (`SimulatedRig.truss_tally`: the truth) beside what the
+    controller says of it."""
+    return {"scene_id": res.truss_id, "outcome": res.outcome, "end_cause": res.end_cause,
+            "seconds": res.seconds, "truss": rig.truss_tally() or {},
+            "attempts": [{"success": a.outcome == "success", "failure_state": a.failure_state,
+                          "failure_cause": a.failure_cause, "timings": a.timings, "target": a.target,
+                          "loop": a.loop} for a in res.fruits]}
+
+
+def summarise_trusses(records: list[dict], wall_s: float) -> dict:
+    """The demo's report in truss mode: the fruit attempts as `summarise_hil` gives them
+    (episodes = attempts, their success rate, failures by cause, loop timing), and per truss the
+    ripe fruits, picked, unripe picked, dropped, and the seconds per picked fruit (from the
+    controller's first look to both arms home)."""
+    report = summarise_hil([a for r in records for a in r["attempts"]], wall_s)
+    tallies = [r["truss"] for r in records]
+    ripe = sum(t.get("ripe", 0) for t in tallies)
+    picked = sum(t.get("ripe_picked", 0) for t in tallies)
+    per_fruit = [r["seconds"] / r["truss"]["ripe_picked"] for r in records if r["truss"].get("ripe_picked")]
+    report.update({
+        "trusses": len(records), "ripe_fruits": ripe, "picked": picked, "pick_rate": picked / ripe if ripe else None,
+        "unripe_picked": sum(t.get("unripe_picked", 0) for t in tallies),
+        "damaged_or_dropped": sum(t.get("dropped", 0) for t in tallies),
+        "seconds_per_fruit_median": float(np.median(per_fruit)) if per_fruit else None,
+        "truss_outcomes": {o: sum(r["outcome"] == o for r in records) for o in sorted({r["outcome"] for r in records})},
+    })
+    return report
+
+
+def _camera_view(ax, scene, title: str) -> None:
+    """The scene as the rig's camera sees it before the harvest, on the matplotlib axes `ax`."""
+    from sim.camera import CameraConfig, render
+    from sim.world import HarvestWorld
+
+    w = HarvestWorld()
+    w.load_scene(scene)
+    frame = render(w, CameraConfig())
+    w.close()
+    ax.imshow(frame.rgb)
+    ax.set_title(title)
+    ax.axis("off")
+
+
+def _picture_truss(rig: SimulatedRig, scene, res, path: Path, rec: dict) -> None:
+    """The camera's view of the truss before the harvest, and in 3-D the peduncle, each fruit
+    (picked, left ripe, left unripe) and both TCPs' paths over every attempt."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(11, 4.2))
+    _camera_view(fig.add_subplot(1, 2, 1), scene, f"camera view, truss of scene {scene.seed}")
+    ax3 = fig.add_subplot(1, 2, 2, projection="3d")
+    kin = rig.kin
+    for k, arm in enumerate(("left", "right")):
+        role = "tomato" if arm == scene.tomato_arm else "branch"
+        for i, a in enumerate(res.fruits):
+            if not a.trace:
+                continue
+            p = kin.tcp(arm, np.array(a.trace)[:, 6 * k: 6 * k + 6])[:, :3, 3]
+            ax3.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:red" if role == "tomato" else "tab:green", lw=1,
+                     label=f"{arm} arm TCP ({role})" if i == 0 else None)
+    ped = np.array(scene.truss.peduncle)
+    ax3.plot(ped[:, 0], ped[:, 1], ped[:, 2], color="darkgreen", lw=3, label="peduncle")
+    picked, ripe_ones = set(rec["truss"].get("picked", [])), set(scene.truss.ripe())
+    for i, f in enumerate(scene.truss.fruits):
+        ripe = i in ripe_ones
+        style = dict(marker="x", color="black", s=60) if i in picked else \
+            dict(marker="o", color="red" if ripe else "tab:olive", s=60)
+        ax3.scatter(*f.center, **style)
+    ax3.scatter([], [], marker="x", color="black", label="picked")
+    ax3.scatter([], [], marker="o", color="red", label="left (ripe)")
+    ax3.scatter([], [], marker="o", color="tab:olive", label="left (not ripe)")
+    ax3.set_xlabel("x (m)")
+    ax3.set_ylabel("y (m)")
+    ax3.set_zlabel("z (m)")
+    ax3.legend(fontsize=7)
+    t = rec["truss"]
+    ax3.set_title(f"{t.get('ripe_picked', 0)} of {t.get('ripe', 0)} ripe fruits picked, {res.seconds:.0f} s "
+                  f"({res.outcome}: {res.end_cause})"[:70], fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def _picture(rig: SimulatedRig, scene, att, path: Path, rec: dict) -> None:
@@ -147,20 +257,10 @@ def _picture(rig: SimulatedRig, scene, att, path: Path, rec: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sim.camera import CameraConfig, render
-    from sim.world import HarvestWorld
-
-    w = HarvestWorld()
-    w.load_scene(scene)
-    frame = render(w, CameraConfig())
-    w.close()
     q = np.array(att.trace) if att.trace else DEFAULT_MODEL.home_dual()[None, :]  # it never left home
     kin = rig.kin
     fig = plt.figure(figsize=(11, 4.2))
-    ax = fig.add_subplot(1, 2, 1)
-    ax.imshow(frame.rgb)
-    ax.set_title(f"camera view, scene {scene.seed}")
-    ax.axis("off")
+    _camera_view(fig.add_subplot(1, 2, 1), scene, f"camera view, scene {scene.seed}")
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
     for k, arm in enumerate(("left", "right")):
         p = kin.tcp(arm, q[:, 6 * k: 6 * k + 6])[:, :3, 3]

@@ -41,6 +41,8 @@ from sim.scene import Scene
 from sim.truss import PULL_M, TWIST_RAD, TrussPhysics
 from sim.world import HarvestWorld
 
+_CLOSED_ON_SOMETHING = ("HOLDING", "DETACHING", "DETACHED")  # gripper states with the jaws on an object
+
 #: The simulated rig shares this machine's two cores (and, in-process, the GIL) with the emulators
 #: and the renderer: it allows 6 cycles of state age, 10 missed cycles in a row (0.33 s), 0.25 rad of tracking
 #: lag and 2 s from frame to approach; the robot PC keeps the config schema's defaults. Keys as in
@@ -181,10 +183,12 @@ class SimulatedRig:
 
     def _truss_tick(self, scene: Scene, q: np.ndarray, dt: float) -> None:
         """One monitor tick of a truss scene: jaws from the TCPs and the firmware's widths, what
-        lies between them to the firmware, grasps on HOLDING, releases on opening, the wrist's
-        bend-and-pull while DETACHING (held until the gripper opens), and the pick when the
-        target's pedicel broke with it in the hand."""
+        lies between them to the firmware, grasps on HOLDING (made before the step, so that a
+        DETACH the controller sends within a tick of HOLDING bends a held fruit), releases on
+        opening, the wrist's bend-and-pull while DETACHING (held until the gripper opens), and the
+        pick when the target's pedicel broke with it in the hand."""
         ph, ev = self.physics, self.truss_events
+        t_cpu = time.thread_time()
         tcp = {}
         for g, arm in (("tomato", scene.tomato_arm), ("branch", scene.branch_arm)):
             k = 0 if arm == "left" else 1
@@ -194,10 +198,6 @@ class SimulatedRig:
             ev["twist"] = min(TWIST_RAD, ev.get("twist", 0.0) + TWIST_RAD * dt / tg.detach_time)
         elif tg.state in ("OPEN", "OPENING"):
             ev["twist"] = 0.0
-        widths = {g: self.grippers[g].width for g in ("tomato", "branch")}
-        t_cpu = time.thread_time()
-        tw = ev.get("twist", 0.0)
-        ph.step(tcp, widths, max(dt, ph.dt), twist={"tomato": tw}, pull={"tomato": PULL_M * tw / TWIST_RAD})
         target = ph.truss.target
         for g in ("tomato", "branch"):
             node = self.grippers[g]
@@ -210,7 +210,9 @@ class SimulatedRig:
                 node.object_width = got[1] if got else None
             if node.state == prev:
                 continue
-            if node.state == "HOLDING":
+            if node.state in _CLOSED_ON_SOMETHING and prev not in _CLOSED_ON_SOMETHING:
+                # HOLDING, or already DETACHING: the controller may command DETACH within a tick
+                # of HOLDING, and the jaws hold what they closed on all the same
                 moved = ph.fruit_displacement(target)
                 kind = ph.grasp(g, force=node.force)
                 ev[f"{g}_closed_on"] = kind
@@ -220,12 +222,15 @@ class SimulatedRig:
                 ev[f"{g}_closed_on"] = None
                 if g == "tomato":
                     ev["moved_before_close_m"] = round(ph.fruit_displacement(target), 4)
+        widths = {g: self.grippers[g].width for g in ("tomato", "branch")}
+        tw = ev.get("twist", 0.0)
+        ph.step(tcp, widths, max(dt, ph.dt), twist={"tomato": tw}, pull={"tomato": PULL_M * tw / TWIST_RAD})
         if ph.slipped["tomato"]:
             ev["slipped"] = True
         for g in ("tomato", "branch"):  # a grasp the physics let go of: the jaws close on empty
             node, kind = self.grippers[g], str(ev.get(f"{g}_closed_on"))
             held = kind == "peduncle" or kind.startswith("fruit:")
-            if node.state in ("HOLDING", "DETACHING", "DETACHED") and held and ph.holding(g) is None \
+            if node.state in _CLOSED_ON_SOMETHING and held and ph.holding(g) is None \
                     and ph.between_jaws(g) is None:
                 node.lose_object()
                 ev[f"{g}_lost"] = kind

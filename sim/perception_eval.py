@@ -19,6 +19,10 @@ from controller.stats import EVAL_KEYS, summarise
 from sim import MODELS
 from sim.dataset import FrameRenderer, visible_fraction
 
+#: m: a located centre this near a fruit of the scene's truss is that fruit (another truss's fruits lie
+#: farther off)
+ON_TRUSS_M = 0.02
+
 DEFAULT_SEGMENTER = MODELS / "segmenter.onnx"
 
 
@@ -80,7 +84,7 @@ def bench_perception(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, pr
     rec: dict[str, list] = {k: [] for k in ("tomato_mm", "branch_mm", "radius_mm", "seg_ms", "geo_ms", "dist",
                                             "visible", "total_ms")}
     failures: dict[str, int] = {}
-    chose_target = 0
+    chose_target = on_truss = 0
     with FrameRenderer(tier) as r:
         warm = r.render(seeds[0]).frame  # imports and first-call allocations stay out of the timings
         Localizer(warm.intrinsics, warm.cam_to_robot).locate(warm.depth, warm.mask)
@@ -108,6 +112,7 @@ def bench_perception(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, pr
             k = int(np.argmin(err))
             target = k == t.get("target", 0)
             chose_target += int(target)
+            on_truss += int(err[k] < ON_TRUSS_M)
             rec["tomato_mm"].append(1e3 * err[k])
             if target:
                 rec["branch_mm"].append(1e3 * float(np.linalg.norm(res.branch_point - t["branch_point"])))
@@ -119,7 +124,8 @@ def bench_perception(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, pr
     tom = np.array(rec["tomato_mm"])
     out = {
         "frames": len(seeds), "seeds": [seeds[0], len(seeds)], "tier": tier, "mask_source": mask_source,
-        "located": len(rec["tomato_mm"]), "chose_scene_target": chose_target, "no_target": failures,
+        "located": len(rec["tomato_mm"]), "chose_scene_target": chose_target,
+        "chose_a_fruit_of_the_scene_truss": on_truss, "no_target": failures,
         "tomato_center_error_mm": _pct(tom), "branch_point_error_mm": _pct(rec["branch_mm"]),
         "radius_error_mm": _pct(rec["radius_mm"]),
         "tomato_center_error_mm_0.4_0.8m": _pct(tom[band]) if band.any() else {},

@@ -11,19 +11,22 @@ world), the scene's `Truss`:
   rotation is the one whose spring torque holds the scene's pose against gravity, so that pose is
   the rest pose: the truss hangs as sampled, deflects under an extra load and springs back; it
   springs up when a fruit comes off;
-* each fruit as a sphere of density `FRUIT_DENSITY` on a spherical knuckle joint at its
-  `pedicel_top` (the same law, k = `detach_torque` / `KNUCKLE_BREAK_RAD`); the pedicel breaks
-  (the fruit becomes a free body) when the knuckle's reaction force exceeds `Truss.detach_force`
-  (N, low-passed over 10 ms) or its bending/twist torque `Truss.detach_torque` (N·m);
+* each fruit on a stalk: a thin link from a spherical knuckle joint at its `pedicel_top` (the
+  same law, k = `detach_torque` / `KNUCKLE_BREAK_RAD`) to the calyx on the fruit's surface, and
+  the fruit, a sphere of density `FRUIT_DENSITY`, on a second spherical joint there (k the
+  stalk's bending, `CALYX_STIFFNESS`, or what holds the fruit's pose); the pedicel breaks at
+  the knuckle (the fruit becomes a free body) when the knuckle's load change reaches
+  ΔF/`Truss.detach_force` + ΔM/`Truss.detach_torque` ≥ 1 (ΔF low-passed over 10 ms);
 * each gripper's jaws as two kinematic finger pads (`JAW_PAD_HALF`, m) on the TCP frame's x axis,
   their inner faces ±width/2 from the approach axis (tool z), set every step from the arm's TCP
   pose and the firmware's jaw width; a `twist` (rad) swings them about the approach axis through
   the held fruit's knuckle (a bending pick), a `pull` (m) draws them back along it.
 
 What lies between the jaws is found by ray tests between the pads (`between_jaws`), never from a
-distance to a target. `grasp()` fixes the held object to a pad; the tomato grasp holds by friction
-only (`FRICTION` × grip force on both pads: a larger pull or twist slips), the branch grasp up to
-`BRANCH_HOLD_N`. Leaves and other plant parts are static and only seen by the jaws' rays (the
+distance to a target; jaws close on a fruit where both pads touch it. `grasp()` fixes the held
+object to a pad; the tomato grasp holds by friction only (it carries at most `FRICTION` × grip
+force on both pads: a larger pull draws the fruit out, and `SLIP_M` of sliding lets it go), the
+branch grasp up to `BRANCH_HOLD_N`. Leaves and other plant parts are static and only seen by the jaws' rays (the
 truss passes through them).
 
 Explicit springs on light links need a small step: links are given at least the rotational
@@ -48,8 +51,13 @@ BRANCH_HOLD_N = 60.0  # N: what the branch gripper's grasp holds before it gives
 JAW_PAD_HALF = (0.004, 0.015, 0.02)  # m: half thickness (jaw axis, tool x), half height (tool y), half depth (tool z)
 DAMPING_RATIO = 0.15  # of a fruit-loaded joint
 GRAVITY = 9.81  # m/s²
+PEDICEL_DENSITY = 1000.0  # kg/m³
+PEDICEL_RADIUS = 0.0022  # m (the stalk the greenhouse plant draws)
+MIN_STALK = 0.005  # m: the shortest stalk between knuckle and calyx
+CALYX_STIFFNESS = 0.05  # N·m/rad: the stalk bending at the calyx (E·I/L: E 60 MPa, r 2.2 mm, L 2 cm)
 KNUCKLE_BREAK_RAD = 1.0  # rad: a pedicel bent this far at its knuckle reaches `detach_torque` (assumed)
 SAG_RAD = 0.15  # rad: the most a peduncle joint is bent by the truss's weight from its unloaded rotation
+SLIP_M = 0.01  # m: how far a fruit slides in the tomato gripper's jaws before it is out of them
 TWIST_RAD = 1.4  # rad: the tomato gripper's wrist twist about the approach axis while DETACHING
 PULL_M = 0.03  # m: and its pull back along the approach axis meanwhile
 WAKE_DISTANCE = 0.2  # m: a TCP closer than this to the truss keeps the physics stepping
@@ -115,6 +123,7 @@ class _Grasp:
     pad: int
     force_cap: float  # N
     torque_cap: float  # N·m
+    rel_pos: np.ndarray  # m: the held object's centre in the pad's frame when grasped
 
 
 class TrussPhysics:
@@ -171,6 +180,7 @@ class TrussPhysics:
         masses, shapes, lpos, ipos, parents = [], [], [], [], []
         self.seg_link: list[int] = []
         self.fruit_link: list[int] = [0] * len(t.fruits)
+        self.knuckle_link: list[int] = [0] * len(t.fruits)  # each fruit's stalk, on its knuckle joint
         self.fruit_mass: list[float] = [0.0] * len(t.fruits)
         self._seg_vec = []
         com_expected = []
@@ -192,13 +202,23 @@ class TrussPhysics:
                 if on_seg[k] != i:
                     continue
                 top, ctr = np.asarray(f.pedicel_top, float), np.asarray(f.center, float)
+                calyx = self._calyx(f)
+                # the stalk: knuckle to calyx, on the breakable knuckle joint (no collision shape)
+                shapes.append(-1)
+                masses.append(PEDICEL_DENSITY * math.pi * PEDICEL_RADIUS ** 2 * float(np.linalg.norm(calyx - top)))
+                lpos.append(tuple(top - pts[i]))
+                ipos.append(tuple((calyx - top) / 2))
+                parents.append(self.seg_link[-1] + 1)
+                self.knuckle_link[k] = len(masses) - 1
+                com_expected.append((top + calyx) / 2)
+                # the fruit on the calyx joint at the stalk's end
                 shapes.append(p.createCollisionShape(p.GEOM_SPHERE, radius=f.radius,
-                                                     collisionFramePosition=tuple(ctr - top), physicsClientId=c))
+                                                     collisionFramePosition=tuple(ctr - calyx), physicsClientId=c))
                 m = FRUIT_DENSITY * 4.0 / 3.0 * math.pi * f.radius ** 3
                 masses.append(m)
-                lpos.append(tuple(top - pts[i]))
-                ipos.append(tuple(ctr - top))
-                parents.append(self.seg_link[-1] + 1)
+                lpos.append(tuple(calyx - top))
+                ipos.append(tuple(ctr - calyx))
+                parents.append(self.knuckle_link[k] + 1)
                 self.fruit_link[k] = len(masses) - 1
                 self.fruit_mass[k] = m
                 com_expected.append(ctr)
@@ -215,15 +235,19 @@ class TrussPhysics:
             raise RuntimeError("pybullet numbered the truss's links otherwise than built")
         self.nseg, self.nlinks = nseg, n
         self.joints = list(range(n))
-        self._is_fruit = np.zeros(n, dtype=bool)
-        self._is_fruit[self.fruit_link] = True
+        self._is_knuckle = np.zeros(n, dtype=bool)
+        self._is_knuckle[self.knuckle_link] = True
+        self._is_calyx = np.zeros(n, dtype=bool)
+        self._is_calyx[self.fruit_link] = True
         # each joint's unloaded (rest) rotation: the spring holds the scene's pose against gravity
         self._bias, i_sub = self._gravity_load(np.asarray(masses), parents)
         # stiffness: the truss's k per peduncle joint, at least what holds the sampled pose within
         # SAG_RAD of the unloaded one (the peduncle thickens towards the stem, where it carries
         # the whole truss); the pedicels' knuckles k = detach_torque / KNUCKLE_BREAK_RAD
-        self.k = np.maximum(t.stiffness, np.linalg.norm(self._bias, axis=1) / SAG_RAD)
-        self.k[self._is_fruit] = t.detach_torque / KNUCKLE_BREAK_RAD
+        sag = np.linalg.norm(self._bias, axis=1) / SAG_RAD
+        self.k = np.maximum(t.stiffness, sag)
+        self.k[self._is_knuckle] = t.detach_torque / KNUCKLE_BREAK_RAD
+        self.k[self._is_calyx] = np.maximum(CALYX_STIFFNESS, sag[self._is_calyx])
         # damping: DAMPING_RATIO of what each joint carries swinging on it as one rigid body
         self.damping = 2.0 * DAMPING_RATIO * np.sqrt(self.k * i_sub)
         # the inertia floor keeps the explicit spring–damper stable in the chain's fastest mode
@@ -251,6 +275,17 @@ class TrussPhysics:
             self._names[(self.body, j)] = f"fruit:{k}"
         self._rest_conj = _quat_exp(-self._bias / self.k[:, None])
         self._active = np.ones(n, dtype=bool)
+
+    @staticmethod
+    def _calyx(f: Fruit) -> np.ndarray:
+        """Where fruit `f`'s stalk meets it (m): on its surface towards the knuckle, the stalk at
+        least `MIN_STALK` long."""
+        top, ctr = np.asarray(f.pedicel_top, float), np.asarray(f.center, float)
+        d = top - ctr
+        dist = float(np.linalg.norm(d))
+        if dist < 1e-9:
+            raise ValueError("a fruit's knuckle lies at its centre")
+        return ctr + d / dist * min(f.radius, dist - MIN_STALK)
 
     @staticmethod
     def _segment_of(pts: np.ndarray, x: np.ndarray) -> int:
@@ -353,22 +388,39 @@ class TrussPhysics:
         hits = p.rayTestBatch(starts, ends, collisionFilterMask=_TRUSS | _STATIC, physicsClientId=self.cid)
         span = 2 * half
         found: dict[str, float] = {}
+        parts: dict[str, set[tuple[int, int]]] = {}  # the bodies and links the rays met, per kind
         for i in range(len(grid)):
             ha, hb = hits[i], hits[i + len(grid)]
             if ha[0] < 0 or hb[0] < 0:
                 continue
-            ka = self._names.get((ha[0], ha[1] if ha[0] == self.body else -1), "other")
-            kb = self._names.get((hb[0], hb[1] if hb[0] == self.body else -1), "other")
-            w = span * (1.0 - ha[2] - hb[2]) - 0.0
-            w = max(0.0, w - 0.0)
-            for kind in {ka, kb}:
+            hit_a = (ha[0], ha[1] if ha[0] == self.body else -1)
+            hit_b = (hb[0], hb[1] if hb[0] == self.body else -1)
+            ka, kb = self._names.get(hit_a, "other"), self._names.get(hit_b, "other")
+            w = max(0.0, span * (1.0 - ha[2] - hb[2]))
+            for kind, hit in ((ka, hit_a), (kb, hit_b)):
                 found[kind] = max(found.get(kind, 0.0), w)
+                parts.setdefault(kind, set()).add(hit)
         if not found:
             return None
         if "leaf" in found:
             return "leaf", max(found.values())
         kind = max(found, key=lambda k: found[k])
+        if kind.startswith("fruit:"):  # jaws close on a fruit where they touch it (a stem is clamped)
+            return kind, self._touch_width(gripper, sorted(parts[kind]))
         return kind, found[kind]
+
+    def _touch_width(self, gripper: str, parts: list[tuple[int, int]]) -> float:
+        """The jaw width (m) at which both pads touch the truss `parts` (body, link) as they lie
+        now: the width now less each pad's gap to them (negative where a pad already presses in),
+        from the shapes' closest points. The rays' chord is shorter than a part's extent when it
+        lies off the pads' centre, and closing to it would crush the part."""
+        width = self._pad_pose[gripper][2]
+        gaps = []
+        for pad in self.pads[gripper]:
+            d = [pt[8] for body, link in parts
+                 for pt in p.getClosestPoints(pad, body, 0.2, -1, link, physicsClientId=self.cid)]
+            gaps.append(min(d, default=0.0))
+        return max(0.0, width - gaps[0] - gaps[1])
 
     def grasp(self, gripper: str, force: float = 20.0) -> str | None:
         """Fix what lies between the jaws to a pad (a constraint); returns its kind, or None when
@@ -423,10 +475,13 @@ class TrussPhysics:
         rel_pos, rel_orn = p.multiplyTransforms(inv[0], inv[1], obj_pos, obj_orn)
         cid = p.createConstraint(pad, -1, body, link, p.JOINT_FIXED, (0, 0, 0), rel_pos, (0, 0, 0),
                                  parentFrameOrientation=rel_orn, childFrameOrientation=(0, 0, 0, 1), physicsClientId=c)
-        p.changeConstraint(cid, maxForce=max(cap_f, cap_t) * 3.0, physicsClientId=c)
+        # the tomato grasp is friction: it carries at most what friction holds, and beyond that the
+        # fruit slides in the jaws (`_check_slip`); the branch grasp is a clamp
+        friction = gripper == "tomato"
+        p.changeConstraint(cid, maxForce=cap_f if friction else max(cap_f, cap_t) * 3.0, physicsClientId=c)
         for pb in self.pads[gripper]:
             p.setCollisionFilterPair(pb, body, -1, link, 0, physicsClientId=c)
-        self.grasps[gripper] = _Grasp(kind, body, link, cid, pad, cap_f, cap_t)
+        self.grasps[gripper] = _Grasp(kind, body, link, cid, pad, cap_f, cap_t, np.asarray(rel_pos))
         if gripper == "tomato":
             self._slip_lp[:] = 0.0
 
@@ -517,11 +572,11 @@ class TrussPhysics:
     def _knuckle_forces(self, states) -> np.ndarray:
         """The knuckles' reaction forces (n_fruits, 3), N, in the world frame (the sensor reads
         in the fruit's link frame)."""
-        if not self.fruit_link:
+        if not self.knuckle_link:
             return np.zeros((0, 3))
-        links = p.getLinkStates(self.body, self.fruit_link, physicsClientId=self.cid)
+        links = p.getLinkStates(self.body, self.knuckle_link, physicsClientId=self.cid)
         return np.array([np.reshape(p.getMatrixFromQuaternion(st[5]), (3, 3)) @ np.asarray(states[j][2][:3])
-                         for st, j in zip(links, self.fruit_link)])
+                         for st, j in zip(links, self.knuckle_link)])
 
     def _check_pedicels(self, states, torque: np.ndarray) -> None:
         """Break a pedicel whose load beyond the one it carries in the sampled pose reaches the
@@ -530,7 +585,7 @@ class TrussPhysics:
         alpha = self.dt / (self.dt + 0.01)
         forces = self._knuckle_forces(states)
         t = self.truss
-        for k, j in enumerate(self.fruit_link):
+        for k, j in enumerate(self.knuckle_link):
             if k in self.detached:
                 continue
             df = float(np.linalg.norm(forces[k] - self._f0[k]))
@@ -548,14 +603,19 @@ class TrussPhysics:
         f = self.truss.fruits[k]
         shape = p.createCollisionShape(p.GEOM_SPHERE, radius=f.radius, physicsClientId=c)
         body = p.createMultiBody(self.fruit_mass[k], shape, -1, st[0], st[1], physicsClientId=c)
-        p.resetBaseVelocity(body, st[6], st[7], physicsClientId=c)
+        held = any(gr.body == self.body and gr.link == j for gr in self.grasps.values())
+        # a fruit in the hand goes on with the pads (the break's own impulse is the stiff solver's,
+        # not the fruit's); a fruit nothing holds keeps the speed it had
+        p.resetBaseVelocity(body, (0.0, 0.0, 0.0) if held else st[6], (0.0, 0.0, 0.0) if held else st[7],
+                            physicsClientId=c)
         p.setCollisionFilterGroupMask(body, -1, _TRUSS, _PADS | _RAY, physicsClientId=c)
         p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
         self._names[(body, -1)] = f"fruit:{k}"
-        # the plant's link becomes a weightless ghost
+        # the plant's stalk and fruit links become weightless ghosts
         p.setCollisionFilterGroupMask(self.body, j, 0, 0, physicsClientId=c)
-        p.changeDynamics(self.body, j, mass=1e-4, localInertiaDiagonal=[1e-4] * 3, physicsClientId=c)
-        self._active[j] = False
+        for link in (self.knuckle_link[k], j):
+            p.changeDynamics(self.body, link, mass=1e-4, localInertiaDiagonal=[1e-4] * 3, physicsClientId=c)
+            self._active[link] = False
         self.detached.add(k)
         self.free_fruit[k] = body
         for g, gr in list(self.grasps.items()):
@@ -565,15 +625,20 @@ class TrussPhysics:
                 self._attach(g, gr.kind, body, -1, gr.force_cap, gr.torque_cap)
 
     def _check_slip(self) -> None:
-        """The tomato grasp gives (the fruit is let go) when its force or torque, low-passed over
-        10 ms like the knuckles', exceeds what friction holds."""
+        """The tomato grasp gives (the fruit is let go) when the fruit has slid `SLIP_M` in the
+        jaws (the grasp carries at most the friction force, so a larger pull draws the fruit out),
+        or when its torque, low-passed over 10 ms like the knuckles', exceeds what friction holds."""
         gr = self.grasps.get("tomato")
         if gr is None:
             return
         st = p.getConstraintState(gr.cid, physicsClientId=self.cid)
         load = np.array([np.linalg.norm(st[:3]), np.linalg.norm(st[3:6])])
         self._slip_lp += self.dt / (self.dt + 0.01) * (load - self._slip_lp)
-        if self._slip_lp[0] > gr.force_cap or self._slip_lp[1] > gr.torque_cap:
+        pad_pos, pad_orn = p.getBasePositionAndOrientation(gr.pad, physicsClientId=self.cid)
+        obj_pos, _ = self._com_pose(gr.body, gr.link)
+        inv = p.invertTransform(pad_pos, pad_orn)
+        rel = np.asarray(p.multiplyTransforms(inv[0], inv[1], obj_pos, (0, 0, 0, 1))[0])
+        if float(np.linalg.norm(rel - gr.rel_pos)) > SLIP_M or self._slip_lp[1] > gr.torque_cap:
             self.release("tomato")
             self.slipped["tomato"] = True
 

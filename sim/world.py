@@ -77,6 +77,8 @@ def leaflet_mesh(half_length: float, half_width: float, camber: float, n: int = 
 
 
 MAX_LINKS = 120  # parts per compound body (PyBullet allows 127 links)
+#: the parts of the target truss the tomato tool may touch in truss mode (`tool_touches_truss`)
+TRUSS_FRUIT_PARTS = ("truss.fruit", "plant.truss.pedicel")
 ARM_GROUP, STATIC_GROUP = 1, 2  # collision filter groups: the arms (PyBullet's default) and a plant's parts
 
 
@@ -97,8 +99,9 @@ class HarvestWorld:
         self._peduncle_links: dict[int, list[int]] = {}  # compound bodies: links that are a peduncle
         self._scene_bodies: list[str] = []
         self._kinds: dict[str, str] = {}
-        #: the tomato arm's tool may touch every fruit of the truss, not only the target (a whole
-        #: truss is harvested: each fruit is a target in turn; the rig's `--truss` mode)
+        #: the tomato arm's tool may touch every fruit of the truss and its pedicel (which ends on
+        #: the fruit), not only the target (a whole truss is harvested: each fruit is a target in
+        #: turn; the rig's `--truss` mode)
         self.tool_touches_truss = False
         self._arm_joint_ids = list(range(6))
         self._build_robot()
@@ -387,7 +390,7 @@ class HarvestWorld:
                     continue  # the arm's base column stands on the plate
                 if own.get(a) == b:
                     continue
-                if self.tool_touches_truss and own.get(a) == "tomato" and b.startswith("truss.fruit"):
+                if self.tool_touches_truss and own.get(a) == "tomato" and b.startswith(TRUSS_FRUIT_PARTS):
                     continue
                 kind = "arm-arm" if okind == "arm" else f"arm-{okind}"
                 key = (a, b)

@@ -57,11 +57,21 @@ def test_demo_writes_its_report_and_picture(tmp_path):
                         "--out", str(out)], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-2000:]
     rep = json.loads((out / "report.json").read_text())
-    for k in ("episodes", "success_rate", "failures_by_cause", "loop"):
+    for k in ("episodes", "success_rate", "failures_by_cause", "loop", "trusses", "ripe_fruits", "picked",
+              "pick_rate", "unripe_picked", "damaged_or_dropped"):
         assert k in rep, k
-    assert rep["episodes"] == 1 and {"p50", "p99", "max"} <= set(rep["loop"]["wake_lateness_ms"])
+    assert rep["mode"] == "truss" and rep["trusses"] == 1 and rep["ripe_fruits"] >= 1  # a truss by default
+    assert rep["episodes"] >= 1 and {"p50", "p99", "max"} <= set(rep["loop"]["wake_lateness_ms"])
     assert "missed_cycles" in rep["loop"] and rep["mask_source"].startswith("segmenter")
     assert (out / "harvest.png").stat().st_size > 10_000 and (out / "records.sqlite").exists()
+    from controller.records import RecordStore
+
+    store = RecordStore(out / "records.sqlite")
+    try:
+        (row,) = store.trusses()  # the truss and its fruits are in the records
+        assert len(store.attempts()) == rep["episodes"] and row["outcome"] in ("done", "failed", "stopped")
+    finally:
+        store.close()
 
 
 def test_eval_scores_the_constrained_planner_like_a_policy(tmp_path):

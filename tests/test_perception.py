@@ -72,3 +72,20 @@ def test_bad_input_is_no_target_with_a_reason(frames, case):
 def test_bad_extrinsic_is_refused():
     with pytest.raises(ValueError):
         Localizer(Intrinsics(), np.eye(3))
+
+
+def test_the_truss_in_front_of_the_robot_is_chosen_over_a_higher_one_beside_it():
+    """Two trusses in view, each fruit hanging from its peduncle: the neighbour's 30 cm to the side
+    hangs higher; the fruit chosen is the highest of the truss in front (smallest |y|)."""
+    loc = Localizer(Intrinsics(640, 480, 615.0, 615.0, 320.0, 240.0), np.eye(4))
+
+    def fruit(x: float, y: float, z: float) -> dict:
+        return {"center": np.array([x, y, z]), "radius": 0.03, "inliers": 200, "rms": 0.001}
+
+    front = [fruit(0.55, 0.02, 0.30), fruit(0.56, -0.03, 0.22)]
+    side = [fruit(0.52, 0.32, 0.42), fruit(0.53, 0.30, 0.35)]
+    peduncles = np.array([f["center"] + (0.0, 0.0, 0.05) for f in front + side])
+    chosen = loc._choose(front + side, peduncles, np.zeros(3))
+    assert chosen is front[0]
+    alone = loc._choose(side, peduncles, np.zeros(3))  # only the side truss in view: its highest fruit
+    assert alone is side[0]

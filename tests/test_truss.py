@@ -167,13 +167,48 @@ def test_the_physics_is_cheap_enough_for_the_rig_thread(scene):
         assert ph.steps / cpu > 600  # steps per CPU second; the rig needs 240 (measured ~2,500 here)
 
 
-def test_without_the_branch_held_the_same_motion_swings_the_truss_and_loses_the_fruit(scene):
-    """On this scene: held, the fruit comes off in the hand; free, the truss swings with the
-    gripper, the grasp slips and the fruit does not end in the hand."""
+def test_without_the_branch_held_the_same_motion_swings_the_truss_far_more(scene):
+    """On this scene: held, the fruit comes off in the hand and the peduncle hardly moves; free,
+    the truss swings with the gripper (the stalk's give lets the pick succeed all the same)."""
     held, free = _pick(scene, hold_branch=True), _pick(scene, hold_branch=False)
     try:
         assert held.detached == {0} and held.holding("tomato") == "fruit:0" and not held.slipped["tomato"]
-        assert free.slipped["tomato"] and free.holding("tomato") is None
+        assert held.peduncle_deflection() < 0.03
+        assert free.peduncle_deflection() > 3 * held.peduncle_deflection()
     finally:
         held.close()
         free.close()
+
+
+def test_jaws_off_the_fruits_centre_close_where_they_touch_it_not_on_the_rays_chord(scene):
+    """A fruit 1 cm off every ray through the pads: the rays meet a chord 2 mm shorter than the
+    fruit; the jaws stop at its full width (both pads touching), so closing does not crush it
+    off its stalk."""
+    tcp = goal_tcp(scene)["tomato"].copy()
+    tcp[:3, 3] += 0.006 * tcp[:3, 1] + 0.008 * tcp[:3, 2]
+    with TrussPhysics(scene) as ph:
+        run(ph, {"tomato": tcp, "branch": far()}, {"tomato": OPEN, "branch": OPEN}, 0.1)
+        kind, width = ph.between_jaws("tomato")
+        assert kind == "fruit:0"
+        assert width == pytest.approx(2 * scene.tomato_radius, abs=0.0005)
+        run(ph, {"tomato": tcp, "branch": far()}, {"tomato": width, "branch": OPEN}, 0.3)
+        assert ph.fruit_displacement(0) < 0.005 and not ph.detached
+
+
+def test_a_pull_beyond_what_friction_holds_draws_the_fruit_out_of_the_jaws(scene):
+    """Gripped with 2 N a pad (2.4 N of friction, far below the pedicel's 20 N), a 5 cm pull with
+    the branch held slides the fruit out: the grasp is let go and the pedicel holds."""
+    tcp = goal_tcp(scene)
+    with TrussPhysics(scene) as ph:
+        w = {"tomato": OPEN, "branch": OPEN}
+        run(ph, tcp, w, 0.2)
+        w = {g: ph.between_jaws(g)[1] for g in w}
+        run(ph, tcp, w, 0.2)
+        assert ph.grasp("tomato", force=2.0) == "fruit:0" and ph.grasp("branch", force=20.0) == "peduncle"
+        pulled = dict(tcp)
+        pulled["tomato"] = tcp["tomato"].copy()
+        for k in range(1, 31):
+            pulled["tomato"][:3, 3] = tcp["tomato"][:3, 3] - 0.05 * k / 30 * tcp["tomato"][:3, 2]
+            ph.step(pulled, w, 1 / 60)
+        assert ph.slipped["tomato"] and ph.holding("tomato") is None
+        assert not ph.detached

@@ -79,6 +79,10 @@ def test_the_next_fruit_hangs_from_the_held_peduncle(truss_frame):
     near = loc.locate_on(depth, mask, ped, first.branch_point, order="nearest", tool=far)
     assert isinstance(near, Target)
     assert near.tomato_center[2] <= top.tomato_center[2]
+    # a fruit tried before (its attempt failed) is left: the next one is another
+    other = loc.locate_on(depth, mask, ped, first.branch_point, skip=[top.tomato_center])
+    assert isinstance(other, Target) and np.linalg.norm(other.tomato_center - top.tomato_center) > 0.03
+    assert np.linalg.norm(centres - other.tomato_center, axis=1).min() < 0.006
     # nothing hangs from a peduncle somewhere else
     gone = loc.locate_on(depth, mask, ped + np.array([0.0, 0.0, 1.0]), first.branch_point)
     assert isinstance(gone, NoTarget) and "held truss" in gone.reason
@@ -216,4 +220,45 @@ def test_an_estop_mid_truss_stops_both_arms_and_the_record_keeps_the_pick(tmp_pa
         assert rec["failure_state"] == "BIN" and rec["timings"]["PICK"] > 0
     finally:
         rig.emu.right.inject("release_estop")
+        rig.close()
+
+
+@pytest.mark.slow
+def test_a_later_fruit_that_fails_is_left_and_the_truss_goes_on():
+    """A greenhouse truss (the simulator's masks: every fruit a candidate): the second fruit's
+    approach meets a protective stop; the tomato arm alone backs out to the bin, the branch stays
+    held, and the truss goes on with another fruit."""
+    import dataclasses
+    import threading
+
+    from rig.hil import SimulatedRig, hil_harvest_config
+    from sim.scenebank import load_or_sample
+
+    rig = SimulatedRig()
+    try:
+        cfg = dataclasses.replace(hil_harvest_config(), truss_max_fruits=2)
+        h = rig.connect_controller(hint_policy("goal", "goal"), config=cfg, truss=True)
+        scene = load_or_sample([1_000_002], tier="greenhouse")[0]
+        rig.load(scene)
+        time.sleep(0.1)
+        tomato = rig.emu.left if scene.tomato_arm == "left" else rig.emu.right
+
+        def stop_second_approach() -> None:
+            deadline = time.monotonic() + 90
+            while time.monotonic() < deadline:
+                if h.state == "APPROACH" and rig.picked_fruits:
+                    time.sleep(0.3)
+                    tomato.inject("protective_stop")
+                    return
+                time.sleep(0.01)
+
+        threading.Thread(target=stop_second_approach, daemon=True).start()
+        res = h.harvest_truss("t")
+        outcomes = [(a.outcome, a.failure_state) for a in res.fruits]
+        assert outcomes[0] == ("success", None) and outcomes[1] == ("failed", "APPROACH"), outcomes
+        assert res.fruits[1].phases["recovery"] == "bin"
+        assert len(res.fruits) == 3 and res.outcome == "done", (res.end_cause, outcomes)  # two picked: enough
+        assert res.picked >= 2 and len(rig.picked_fruits) >= 2
+        assert rig.grippers["branch"].state == "OPEN"  # let go only at the end
+    finally:
         rig.close()
