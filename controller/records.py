@@ -43,7 +43,7 @@ MIGRATIONS = {
             end_cause TEXT,
             order_rule TEXT,
             picked INTEGER NOT NULL,          -- fruits picked
-            failed INTEGER NOT NULL,          -- fruit attempts that failed (at most one: it ends the truss)
+            failed INTEGER NOT NULL,          -- fruit attempts that failed (each fruit left on the truss)
             seen_json TEXT NOT NULL,          -- fruits per ripeness stage at the first look
             seen_last_json TEXT NOT NULL,     -- and at the last (what was left on the truss)
             seconds REAL NOT NULL,            -- first look to both arms home
@@ -252,14 +252,18 @@ def summary(rows: list[dict]) -> dict:
 
 def truss_summary(trusses: list[dict]) -> dict | None:
     """Per-truss yield and time per fruit (s) over the truss rows, or None when there are none.
-    Yield: fruits picked over the fruits at the picked stages seen at the first look (the ones
-    the truss offered); time per fruit: a truss's seconds over the fruits it gave."""
+    Yield: fruits picked over the fruits the truss offered at the picked stages (picked, those
+    still there at its last look, and the one whose failure ended it); time per fruit: a truss's
+    seconds over the fruits it gave."""
     from controller.stats import summarise
 
     if not trusses:
         return None
     per_fruit = [t["seconds"] / t["picked"] for t in trusses if t["picked"]]
-    offered = [t["picked"] + t["seen_last"].get("ripe", 0) + t["failed"] for t in trusses]
+    # a fruit whose attempt failed is still on the truss: seen at the last look of a truss that
+    # went on to the end, and only counted apart when a failure ended the truss
+    offered = [t["picked"] + t["seen_last"].get("ripe", 0) + (t["failed"] if t["outcome"] != "done" else 0)
+               for t in trusses]
     yields = [t["picked"] / n for t, n in zip(trusses, offered) if n]
     outcomes: dict[str, int] = {}
     for t in trusses:

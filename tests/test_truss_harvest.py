@@ -103,15 +103,20 @@ def test_trusses_are_recorded_with_their_fruits(tmp_path):
     store.add_truss({"truss_id": "t2", "outcome": "failed", "end_cause": "PICK: slipped", "order": "top-down",
                      "fruits": [_fruit("success"), _fruit("failed", "slipped")], "seen": {"ripe": 3},
                      "seen_last": {}, "seconds": 20.0})
+    # a later fruit failed and was left; the truss went on, and its last look still sees that fruit
+    store.add_truss({"truss_id": "t3", "outcome": "done", "end_cause": "no fruit left to pick", "order": "top-down",
+                     "fruits": [_fruit("success"), _fruit("failed", "slipped"), _fruit("success")],
+                     "seen": {"ripe": 3}, "seen_last": {"ripe": 1}, "seconds": 18.0})
     rows, trusses = store.attempts(), store.trusses()
     store.close()
-    assert [r["truss_id"] for r in rows] == [None, "t1", "t1", "t2", "t2"]
-    assert [(t["picked"], t["failed"]) for t in trusses] == [(2, 0), (1, 1)]
+    assert [r["truss_id"] for r in rows] == [None, "t1", "t1", "t2", "t2", "t3", "t3", "t3"]
+    assert [(t["picked"], t["failed"]) for t in trusses] == [(2, 0), (1, 1), (2, 1)]
     s = truss_summary(trusses)
-    assert s["trusses"] == 2 and s["fruits_picked"] == 3 and s["left_unripe"] == 3
-    assert s["outcomes"] == {"done": 1, "failed": 1}
-    assert s["seconds_per_fruit"]["p50"] == pytest.approx(13.5)  # 7 s and 20 s per fruit
-    assert s["yield_per_truss"]["min"] == pytest.approx(0.5)
+    assert s["trusses"] == 3 and s["fruits_picked"] == 5 and s["left_unripe"] == 3
+    assert s["outcomes"] == {"done": 2, "failed": 1}
+    assert s["seconds_per_fruit"]["p50"] == pytest.approx(9.0)  # 7, 20 and 9 s per fruit
+    assert s["yield_per_truss"]["min"] == pytest.approx(0.5)  # t2: the failure ended it, 1 of 2
+    assert s["yield_per_truss"]["p50"] == pytest.approx(2 / 3)  # t3: 2 of 3 (the left fruit counted once)
     assert truss_summary([]) is None
 
 
