@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from rig.bench_hil import ServiceRig, loop_stats, run_scenes
+from rig.hil import truss_totals
 
 
 def _percentiles(values: list[float]) -> dict:
@@ -42,8 +43,6 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
     finally:
         store.close()
     tallies = [s.get("truss") or {} for s in scenes]
-    ripe = sum(t.get("ripe", 0) for t in tallies)
-    picked = sum(t.get("ripe_picked", 0) for t in tallies)
     per_fruit = [s["s"] / t["ripe_picked"] for s, t in zip(scenes, tallies) if t.get("ripe_picked")]
     # the same less what the looks waited for the simulated camera's render (one frame period on
     # the robot): the service's trusses in the scenes' order, each with its attempts' frame waits
@@ -58,13 +57,9 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
         "seeds": f"{seeds[0]}:{len(seeds)}", "tier": tier, "order": order, "stabilize": stabilize,
         "policy": str(policy), "segmenter": str(segmenter) if segmenter else "simulator mask",
         "trusses": len(scenes),
-        "ripe_fruits": ripe,
-        "picked": picked,
-        "pick_rate": picked / ripe if ripe else None,
-        "unripe_picked": sum(t.get("unripe_picked", 0) for t in tallies),
+        **truss_totals(tallies),
         "seconds_per_fruit": _percentiles(per_fruit),
         "seconds_per_fruit_less_render_wait": _percentiles(no_render),
-        "damaged_or_dropped": sum(t.get("dropped", 0) for t in tallies),
         "trusses_with_a_pick": sum(1 for t in tallies if t.get("ripe_picked")),
         "scenes_timed_out": sum(s["timed_out"] for s in scenes),
         "scenes_arms_homed_by_operator": sum(bool(s.get("operator_homed")) for s in scenes),

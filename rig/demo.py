@@ -23,7 +23,7 @@ import numpy as np
 
 from controller.expert import hint_policy
 from controller.robot_model import DEFAULT_MODEL
-from rig.hil import SimulatedRig, score, summarise_hil
+from rig.hil import SimulatedRig, score, summarise_hil, truss_totals
 from sim import MODELS
 from sim.scenebank import load_or_sample
 
@@ -180,14 +180,9 @@ def summarise_trusses(records: list[dict], wall_s: float) -> dict:
     ripe fruits, picked, unripe picked, dropped, and the seconds per picked fruit (from the
     controller's first look to both arms home)."""
     report = summarise_hil([a for r in records for a in r["attempts"]], wall_s)
-    tallies = [r["truss"] for r in records]
-    ripe = sum(t.get("ripe", 0) for t in tallies)
-    picked = sum(t.get("ripe_picked", 0) for t in tallies)
     per_fruit = [r["seconds"] / r["truss"]["ripe_picked"] for r in records if r["truss"].get("ripe_picked")]
     report.update({
-        "trusses": len(records), "ripe_fruits": ripe, "picked": picked, "pick_rate": picked / ripe if ripe else None,
-        "unripe_picked": sum(t.get("unripe_picked", 0) for t in tallies),
-        "damaged_or_dropped": sum(t.get("dropped", 0) for t in tallies),
+        "trusses": len(records), **truss_totals([r["truss"] for r in records]),
         "seconds_per_fruit_median": float(np.median(per_fruit)) if per_fruit else None,
         "truss_outcomes": {o: sum(r["outcome"] == o for r in records) for o in sorted({r["outcome"] for r in records})},
     })

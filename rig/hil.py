@@ -359,6 +359,16 @@ def score(rig: SimulatedRig, att: Attempt) -> dict:
     return rec
 
 
+def truss_totals(tallies: list[dict]) -> dict:
+    """The rig's truth over trusses (`SimulatedRig.truss_tally` each): ripe fruits, picked (ripe),
+    pick rate, unripe picked, dropped."""
+    ripe = sum(t.get("ripe", 0) for t in tallies)
+    picked = sum(t.get("ripe_picked", 0) for t in tallies)
+    return {"ripe_fruits": ripe, "picked": picked, "pick_rate": picked / ripe if ripe else None,
+            "unripe_picked": sum(t.get("unripe_picked", 0) for t in tallies),
+            "damaged_or_dropped": sum(t.get("dropped", 0) for t in tallies)}
+
+
 def summarise_hil(records: list[dict], wall_s: float) -> dict:
     n = len(records)
     causes: dict[str, int] = {}

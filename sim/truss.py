@@ -160,7 +160,7 @@ class TrussPhysics:
         self.slipped: dict[str, bool] = {g: False for g in GRIPPERS}
         self.steps = 0
         self._force_lp = np.zeros(len(self.truss.fruits))  # N, the knuckles' load change, low-passed
-        self._slip_lp = np.zeros(2)  # N, N·m: the tomato grasp's force and torque, low-passed
+        self._slip_lp = 0.0  # N·m: the tomato grasp's torque, low-passed
         # the knuckles' reaction forces in the sampled pose (world frame, N): one step at rest
         self._f0 = np.zeros((len(self.truss.fruits), 3))
         self._springs()
@@ -466,13 +466,17 @@ class TrussPhysics:
         st = p.getLinkState(body, link, computeForwardKinematics=1, physicsClientId=self.cid)
         return st[0], st[1]
 
+    def _in_pad_frame(self, pad: int, body: int, link: int):
+        """The pose (position m, quaternion) of `body`'s `link` centre of mass in the frame of `pad`."""
+        pad_pos, pad_orn = p.getBasePositionAndOrientation(pad, physicsClientId=self.cid)
+        obj_pos, obj_orn = self._com_pose(body, link)
+        inv = p.invertTransform(pad_pos, pad_orn)
+        return p.multiplyTransforms(inv[0], inv[1], obj_pos, obj_orn)
+
     def _attach(self, gripper: str, kind: str, body: int, link: int, cap_f: float, cap_t: float) -> None:
         c = self.cid
         pad = self.pads[gripper][0]
-        pad_pos, pad_orn = p.getBasePositionAndOrientation(pad, physicsClientId=c)
-        obj_pos, obj_orn = self._com_pose(body, link)
-        inv = p.invertTransform(pad_pos, pad_orn)
-        rel_pos, rel_orn = p.multiplyTransforms(inv[0], inv[1], obj_pos, obj_orn)
+        rel_pos, rel_orn = self._in_pad_frame(pad, body, link)
         cid = p.createConstraint(pad, -1, body, link, p.JOINT_FIXED, (0, 0, 0), rel_pos, (0, 0, 0),
                                  parentFrameOrientation=rel_orn, childFrameOrientation=(0, 0, 0, 1), physicsClientId=c)
         # the tomato grasp is friction: it carries at most what friction holds, and beyond that the
@@ -483,7 +487,7 @@ class TrussPhysics:
             p.setCollisionFilterPair(pb, body, -1, link, 0, physicsClientId=c)
         self.grasps[gripper] = _Grasp(kind, body, link, cid, pad, cap_f, cap_t, np.asarray(rel_pos))
         if gripper == "tomato":
-            self._slip_lp[:] = 0.0
+            self._slip_lp = 0.0
 
     def release(self, gripper: str) -> None:
         """Open: the held object is let go."""
@@ -632,13 +636,9 @@ class TrussPhysics:
         if gr is None:
             return
         st = p.getConstraintState(gr.cid, physicsClientId=self.cid)
-        load = np.array([np.linalg.norm(st[:3]), np.linalg.norm(st[3:6])])
-        self._slip_lp += self.dt / (self.dt + 0.01) * (load - self._slip_lp)
-        pad_pos, pad_orn = p.getBasePositionAndOrientation(gr.pad, physicsClientId=self.cid)
-        obj_pos, _ = self._com_pose(gr.body, gr.link)
-        inv = p.invertTransform(pad_pos, pad_orn)
-        rel = np.asarray(p.multiplyTransforms(inv[0], inv[1], obj_pos, (0, 0, 0, 1))[0])
-        if float(np.linalg.norm(rel - gr.rel_pos)) > SLIP_M or self._slip_lp[1] > gr.torque_cap:
+        self._slip_lp += self.dt / (self.dt + 0.01) * (float(np.linalg.norm(st[3:6])) - self._slip_lp)
+        rel = np.asarray(self._in_pad_frame(gr.pad, gr.body, gr.link)[0])
+        if float(np.linalg.norm(rel - gr.rel_pos)) > SLIP_M or self._slip_lp > gr.torque_cap:
             self.release("tomato")
             self.slipped["tomato"] = True
 
