@@ -35,6 +35,9 @@ from controller.tracking import TargetTracker, TrackingLimits
 log = logging.getLogger("controller.harvester")
 
 STATES = ("PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE", "PICK", "RETREAT", "RELEASE", "HOME")
+#: frames asked for in one look before the camera counts as failed (a time-out or a dropped
+#: connection is asked again, on a fresh connection)
+FRAME_TRIES = 3
 
 
 @dataclass
@@ -292,12 +295,19 @@ class Harvester:
 
     def _look(self, att: Attempt, deadline: float):
         """One frame and its class mask and ripeness map (None without a ripeness-telling
-        segmenter), within `deadline` (monotonic s); the waits go into the attempt's phases."""
+        segmenter), within `deadline` (monotonic s); the waits go into the attempt's phases. A
+        frame the camera fails to send (a time-out, a dropped connection) is asked for again, at
+        most `FRAME_TRIES` times in all, while the deadline allows."""
         tf = time.perf_counter()
-        try:
-            frame = self._bounded(self._frame, deadline)
-        except Exception as exc:  # CameraError and socket errors
-            raise AttemptFailed("PERCEIVE", f"camera: {exc}") from None
+        for k in range(FRAME_TRIES):
+            try:
+                frame = self._bounded(self._frame, deadline)
+                break
+            except Exception as exc:  # CameraError and socket errors
+                if k + 1 == FRAME_TRIES or time.monotonic() >= deadline or self.stop_requested:
+                    raise AttemptFailed("PERCEIVE", f"camera: {exc}") from None
+                log.warning("camera: %s; asking again", exc)
+                att.phases["frame_retries"] = k + 1
         att.phases["frame_ms"] = 1000 * (time.perf_counter() - tf)  # waiting for the camera's frame
         self.healthy()
         if self.segment is not None:

@@ -52,10 +52,16 @@ class PerceptionConfig:
     #: arms' useful reach (a JAKA Zu 5 reaches 0.95 m from its base, 0.3 m to the side), e.g. on
     #: the row behind, and is not a candidate
     max_reach: float = 0.85
-    #: m: the truss to harvest is the one in front of the robot (the platform stops before a
-    #: truss): of the fruits hanging from a peduncle, those within this much of the smallest
-    #: lateral offset from the robot's midplane (|y|) are on it, and the highest of them is picked
-    truss_lateral: float = 0.10
+    #: m: the peduncle of the chosen truss is the branch points joined to its fruit, through gaps
+    #: (a fruit in front of it, a leaf) up to this wide and through the fruits hanging from it
+    truss_gap: float = 0.025
+    #: m: the fruits of one truss lie within this much of each other sideways (|Δy|), and a later
+    #: fruit of a held truss within this much of the hold; the next plant in the row stands
+    #: 0.25-0.40 m beside it
+    truss_halfwidth: float = 0.22
+    #: m: a fruit seen again this near where an earlier look saw it is that fruit (a truss sways
+    #: when a fruit is picked from it)
+    remember_radius: float = 0.04
     ransac_iters: int = 200  # sphere hypotheses
     line_iters: int = 100  # branch-line hypotheses
     seed: int = 0
@@ -244,6 +250,53 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
             "linearity": float(s[0] / max(s.sum(), 1e-12))}
 
 
+def _stages(fits: list[dict], ripeness: np.ndarray | None, shape: tuple, stage_of) -> dict[str, int]:
+    """Sets each fit's "ripeness" (`stage_of(fit, ripeness)`, "unknown" when none) and returns the
+    fits per stage; {} without a ripeness map of the mask's `shape`."""
+    seen: dict[str, int] = {}
+    if ripeness is None or ripeness.shape != shape:
+        return seen
+    for f in fits:
+        f["ripeness"] = stage_of(f, ripeness) or "unknown"
+        seen[f["ripeness"]] = seen.get(f["ripeness"], 0) + 1
+    return seen
+
+
+def _count(fits: list[dict]) -> dict[str, int]:
+    """Fits per ripeness stage (those that have one)."""
+    seen: dict[str, int] = {}
+    for f in fits:
+        if "ripeness" in f:
+            seen[f["ripeness"]] = seen.get(f["ripeness"], 0) + 1
+    return seen
+
+
+def _nothing_to_pick(seen: dict[str, int], pick: Sequence[str], where: str) -> NoTarget:
+    listed = ", ".join(f"{n} {k}" for k, n in sorted(seen.items()))
+    return NoTarget(f"no fruit ripe enough to pick {where} ({listed}; picking {', '.join(pick)})", seen=seen)
+
+
+def _at_most(points: np.ndarray, n: int) -> np.ndarray:
+    """`points` thinned evenly to at most `n`."""
+    return points[np.linspace(0, len(points) - 1, min(len(points), n)).astype(int)]
+
+
+def _confidence(fit: dict, cfg: PerceptionConfig) -> float:
+    """A sphere fit's confidence, 0-1: its inliers (150 and more: full) and its rms."""
+    return min(1.0, fit["inliers"] / 150.0) * max(0.0, 1.0 - fit["rms"] / cfg.max_sphere_rms)
+
+
+def _memo(fit: dict, confidence: float) -> dict:
+    """What a truss's memory keeps of a fit: centre (m), radius (m), ripeness, confidence."""
+    return {"center": np.asarray(fit["center"], float), "radius": float(fit["radius"]),
+            "ripeness": fit.get("ripeness"), "confidence": float(confidence)}
+
+
+def _gap(points: np.ndarray, fruit: dict) -> float:
+    """m from a fitted fruit's surface to the nearest of `points` (negative: inside it)."""
+    return float(np.min(np.linalg.norm(points - fruit["center"], axis=1))) - fruit["radius"]
+
+
 class Localizer:
     """Turns (depth, class mask) frames into a `Target` or a `NoTarget`."""
 
@@ -311,23 +364,66 @@ class Localizer:
         r = r[r >= 0]
         return RIPENESS[int(np.bincount(r, minlength=len(RIPENESS)).argmax())] if len(r) else None
 
-    def _choose(self, fits: list[dict], pts_b: np.ndarray, cam: np.ndarray) -> dict:
-        """The fruit to pick: of those hanging from a seen peduncle (surface within
-        `attach_radius` of a peduncle point), on the truss in front of the robot (within
-        `truss_lateral` of the smallest lateral offset |y|; a neighbouring plant's truss beside it
-        may hang higher), the highest, which on a truss is the one nearest the stem and the first
-        to ripen; with none hanging from a peduncle, the best-seen fruit (most sphere inliers,
-        then the nearest)."""
+    def _choose(self, fits: list[dict], pickable: list[dict], pts_b: np.ndarray, cam: np.ndarray,
+                front: tuple[np.ndarray, list[dict]] | None = None) -> dict | None:
+        """The fruit to pick, of `pickable` (those of `fits` at a stage that may be picked): of the
+        truss in front of the robot (`_front_truss`, or `front` when given), the highest, which on
+        a truss is the one nearest the stem and the first to ripen; None when the truss in front
+        has none to pick. With no fruit hanging from a peduncle, the best-seen pickable fruit (most
+        sphere inliers, then the nearest)."""
+        _, truss = front if front is not None else self._front_truss(fits, pts_b)
+        if truss:
+            ids = {id(f) for f in truss}
+            mine = [f for f in pickable if id(f) in ids]
+            return max(mine, key=lambda f: float(f["center"][2])) if mine else None
+        return max(pickable, key=lambda f: (f["inliers"], -np.linalg.norm(f["center"] - cam)))
+
+    def _front_truss(self, fits: list[dict], pts_b: np.ndarray) -> tuple[np.ndarray, list[dict]]:
+        """The truss in front of the robot (the platform stops before it): the one the fruit
+        nearest the robot's midplane (smallest |y|) of those hanging from a peduncle, at any
+        stage, hangs from (a neighbouring plant's truss beside it may hang higher, or be riper).
+        Returns its peduncle points (m) and fruits (`truss_peduncle`); no fruits when none hangs
+        from a peduncle."""
         hanging = self._hanging(fits, pts_b)
-        if hanging:
-            front = min(abs(float(f["center"][1])) for f in hanging) + self.cfg.truss_lateral
-            return max((f for f in hanging if abs(float(f["center"][1])) <= front), key=lambda f: float(f["center"][2]))
-        return max(fits, key=lambda f: (f["inliers"], -np.linalg.norm(f["center"] - cam)))
+        if not hanging:
+            return np.zeros((0, 3)), []
+        return self.truss_peduncle(pts_b, min(hanging, key=lambda f: abs(float(f["center"][1]))), fits)
+
+    def truss_peduncle(self, pts_b: np.ndarray, fruit: dict, fits: list[dict]) -> tuple[np.ndarray, list[dict]]:
+        """The truss `fruit` hangs from: its peduncle points (m, robot frame), the branch points
+        joined to the fruit through gaps up to `truss_gap` and through the fruits of `fits`
+        hanging from what is joined (a fruit hides part of the rachis), within `truss_halfwidth`
+        of it sideways, never a neighbouring plant's truss beside it; and its fruits (`fruit`
+        first). No points when no branch point lies near the fruit."""
+        import open3d as o3d
+
+        cfg = self.cfg
+        if not len(pts_b):
+            return np.zeros((0, 3)), [fruit]
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(pts_b, float)))
+        pts = np.asarray(pc.voxel_down_sample(cfg.branch_voxel).points)
+        labels = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+                            .cluster_dbscan(cfg.truss_gap, 3))
+        pieces = [pts[labels == k] for k in range(labels.max() + 1)] if labels.size and labels.max() >= 0 else []
+        joined: set[int] = set()
+        visited, frontier, truss = {id(fruit)}, [fruit], [fruit]
+        while frontier:
+            f = frontier.pop()
+            new = [k for k, piece in enumerate(pieces) if k not in joined and _gap(piece, f) <= cfg.attach_radius]
+            joined.update(new)
+            for k in new:
+                for g in fits:
+                    if id(g) not in visited and _gap(pieces[k], g) <= cfg.attach_radius \
+                            and abs(float(g["center"][1] - fruit["center"][1])) <= cfg.truss_halfwidth:
+                        visited.add(id(g))
+                        frontier.append(g)
+                        truss.append(g)
+        return (np.vstack([pieces[k] for k in sorted(joined)]) if joined else np.zeros((0, 3))), truss
 
     def _fruits(self, depth: np.ndarray, mask: np.ndarray, ripeness: np.ndarray | None,
                 pick: Sequence[str] | None):
         """The fruits in a frame that fit a sphere (dicts with "center" m, "radius" m, fit quality,
-        and "ripeness" when a map is given), only those at a stage in `pick`; returns (fits, seen
+        and "ripeness" when a map is given); returns (every fit, those at a stage in `pick`, seen
         per stage, depth m, rng) or a NoTarget that says why there is none."""
         why = _validate(depth, mask, self.intr)
         if why:
@@ -353,18 +449,9 @@ class Localizer:
         if not near:
             return NoTarget(f"no fruit within reach ({len(good)} seen farther than {cfg.max_reach:.2f} m)")
         good = near
-        seen: dict[str, int] = {}
-        if ripeness is not None and ripeness.shape == mask.shape:
-            for f in good:
-                f["ripeness"] = self._fit_ripeness(f, ripeness) or "unknown"
-                seen[f["ripeness"]] = seen.get(f["ripeness"], 0) + 1
-            if pick is not None:
-                good = [f for f in good if f["ripeness"] in pick]
-                if not good:
-                    listed = ", ".join(f"{n} {k}" for k, n in sorted(seen.items()))
-                    return NoTarget(f"no fruit ripe enough to pick in view ({listed}; picking {', '.join(pick)})",
-                                    seen=seen)
-        return good, seen, d, rng
+        seen = _stages(good, ripeness, mask.shape, self._fit_ripeness)
+        pickable = good if pick is None or not seen else [f for f in good if f["ripeness"] in pick]
+        return good, pickable, seen, d, rng
 
     def _hanging(self, fits: list[dict], peduncle: np.ndarray) -> list[dict]:
         """The fits whose surface lies within `attach_radius` of a peduncle point (m)."""
@@ -377,32 +464,93 @@ class Localizer:
     def locate_on(self, depth: np.ndarray, mask: np.ndarray, peduncle: np.ndarray, grasp: np.ndarray,
                   ripeness: np.ndarray | None = None, pick: Sequence[str] | None = None,
                   order: str = "top-down", tool: np.ndarray | None = None, skip: Sequence[np.ndarray] = (),
-                  skip_radius: float = 0.03) -> Target | NoTarget:
+                  skip_radius: float = 0.03, remembered: Sequence[dict] = ()) -> Target | NoTarget:
         """The next fruit to pick from a truss already held: of the fruits hanging from `peduncle`
         (its points, m, robot frame, as seen before the hold) at a stage in `pick`, the highest
         ("top-down") or the one nearest `tool` ("nearest", the tomato gripper's position, m),
         leaving those whose centre lies within `skip_radius` (m) of a point in `skip` (fruits
         already tried). The branch target is `grasp`, where the branch arm holds (m); the peduncle
-        is not looked for again (the branch gripper hides part of it)."""
+        is not looked for again (the branch gripper hides part of it).
+
+        `remembered`: the truss's fruits as an earlier look saw them (dicts with "center" m,
+        "radius" m, "ripeness", "confidence"; `Target.details["truss_fruits"]`). One the camera
+        sees again (a fit within `remember_radius`) takes the new fit; one it no longer sees and
+        cannot see through where it was (the arm holding the truss stands in front of it, or it
+        hangs out of the frame) is still there; one it sees through is gone. When no fruit in view
+        may be picked, the highest (or nearest) remembered one still there is the target
+        (details["remembered"] True). details["truss_fruits"] is the memory brought up to date."""
+        why = _validate(depth, mask, self.intr)
+        if why:
+            return NoTarget(why)
         found = self._fruits(depth, mask, ripeness, pick)
-        if isinstance(found, NoTarget):
-            return found
-        good, seen, _, _ = found
-        hanging = self._hanging(good, np.asarray(peduncle, float).reshape(-1, 3))
-        hanging = [f for f in hanging
-                   if all(float(np.linalg.norm(f["center"] - np.asarray(x, float))) > skip_radius for x in skip)]
-        if not hanging:
+        fits, pickable = ([], []) if isinstance(found, NoTarget) else found[:2]
+        grasp = np.asarray(grasp, float)
+        held = np.asarray(peduncle, float).reshape(-1, 3)
+        on_truss = [f for f in self._hanging(fits, held)
+                    if abs(float(f["center"][1] - grasp[1])) <= self.cfg.truss_halfwidth]
+        memory = self._remember(remembered, on_truss, depth)
+        seen = _count(on_truss)
+        ids = {id(f) for f in on_truss}
+
+        def untried(f: dict) -> bool:
+            return all(float(np.linalg.norm(f["center"] - np.asarray(x, float))) > skip_radius for x in skip)
+
+        mine = [f for f in pickable if id(f) in ids]
+        hanging = [f for f in mine if untried(f)]
+        recalled = [] if hanging else [f for f in memory if f.get("hidden") and untried(f)
+                                       and (pick is None or f.get("ripeness") in pick)]
+        candidates = hanging or recalled
+        if not candidates:
+            if isinstance(found, NoTarget) and not on_truss:
+                return NoTarget(found.reason, seen=found.seen)
+            if pick is not None and seen and not mine:
+                return _nothing_to_pick(seen, pick, "on the held truss")
             return NoTarget("no fruit to pick hangs from the held truss", seen=seen)
         if order == "nearest" and tool is not None:
-            fruit = min(hanging, key=lambda f: float(np.linalg.norm(f["center"] - tool)))
+            fruit = min(candidates, key=lambda f: float(np.linalg.norm(f["center"] - tool)))
         else:
-            fruit = max(hanging, key=lambda f: float(f["center"][2]))
-        conf = min(1.0, fruit["inliers"] / 150.0) * max(0.0, 1.0 - fruit["rms"] / self.cfg.max_sphere_rms)
-        return Target(tomato_center=fruit["center"], tomato_radius=fruit["radius"],
-                      branch_point=np.asarray(grasp, float), branch_axis=np.zeros(3), confidence=float(conf),
+            fruit = max(candidates, key=lambda f: float(f["center"][2]))
+        conf = fruit["confidence"] if "confidence" in fruit else _confidence(fruit, self.cfg)
+        return Target(tomato_center=np.asarray(fruit["center"], float), tomato_radius=float(fruit["radius"]),
+                      branch_point=grasp, branch_axis=np.zeros(3), confidence=float(conf),
                       details={"tomato": {k: v for k, v in fruit.items() if k != "center"},
-                               "tomato_candidates": len(hanging), "seen": seen, "ripeness": fruit.get("ripeness"),
-                               "hanging": len(hanging)})
+                               "tomato_candidates": len(candidates), "seen": seen, "ripeness": fruit.get("ripeness"),
+                               "hanging": len(hanging), "remembered": not hanging, "truss_fruits": memory})
+
+    def _remember(self, remembered: Sequence[dict], now: list[dict], depth: np.ndarray) -> list[dict]:
+        """The memory of a truss's fruits brought up to date with the fits `now` on it (see
+        `locate_on`): every fit now, and each remembered fruit no fit matches that the camera
+        cannot see through (marked "hidden")."""
+        memory = [_memo(f, _confidence(f, self.cfg)) for f in now]
+        d = depth_in_metres(depth)
+        for r in remembered:
+            c = np.asarray(r["center"], float)
+            if any(float(np.linalg.norm(f["center"] - c)) <= self.cfg.remember_radius for f in now):
+                continue
+            if not self._seen_through(r, d):
+                memory.append({**r, "center": c, "hidden": True})
+        return memory
+
+    def _seen_through(self, fruit: dict, d: np.ndarray) -> bool:
+        """The camera sees past where `fruit` hangs: most valid depths inside its projected disk lie
+        beyond its front surface (it is gone). False when the disk is out of the frame, or nothing
+        there has a depth, or something nearer stands in front of it."""
+        disk = self._disk({"center": np.asarray(fruit["center"], float), "radius": float(fruit["radius"])})
+        if disk is None:
+            return False
+        u, v, rad, c = disk
+        h, w = d.shape
+        r = max(1.0, 0.6 * rad)
+        x0, x1, y0, y1 = int(max(0, u - r)), int(min(w, u + r + 1)), int(max(0, v - r)), int(min(h, v + r + 1))
+        if x0 >= x1 or y0 >= y1:
+            return False
+        vs, us = np.ogrid[y0:y1, x0:x1]
+        inside = d[y0:y1, x0:x1][(us - u) ** 2 + (vs - v) ** 2 <= r * r]
+        valid = inside[inside > 0]
+        if len(valid) < 0.3 * max(len(inside), 1):
+            return False
+        front = float(c[2]) - float(fruit["radius"])
+        return float(np.mean(valid > front + 0.03)) >= 0.6
 
     def locate(self, depth: np.ndarray, mask: np.ndarray, ripeness: np.ndarray | None = None,
                pick: Sequence[str] | None = None) -> Target | NoTarget:
@@ -412,18 +560,30 @@ class Localizer:
         found = self._fruits(depth, mask, ripeness, pick)
         if isinstance(found, NoTarget):
             return found
-        good, seen, d, rng = found
+        fits, pickable, seen, d, rng = found
         cfg = self.cfg
         cam = self.cam_to_robot[:3, 3]
         br_px = mask == CLASS_BRANCH
         if not br_px.any():
+            if pick is not None and seen and not pickable:
+                return _nothing_to_pick(seen, pick, "in view")
             return NoTarget("no branch pixels in the mask")
         pts_b = _to_robot(backproject(d, self.intr, br_px), self.cam_to_robot)
-        tomato = self._choose(good, pts_b, cam)
+        front = self._front_truss(fits, pts_b)
+        peduncle, truss = front
+        tomato = self._choose(fits, pickable, pts_b, cam, front) if pickable else None
+        if truss:  # the fruits of the truss in front
+            seen = _count(truss)
+        if tomato is None:
+            return _nothing_to_pick(seen, pick or (), "on the truss in front" if truss else "in view")
         near = pts_b[np.linalg.norm(pts_b - tomato["center"], axis=1) < cfg.branch_search]
         if len(near) < cfg.min_branch_points:
             return NoTarget(f"only {len(near)} branch points near the tomato")
         clusters = _clean(near, cfg, cfg.branch_voxel)
+        if truss and len(peduncle):  # the truss's own peduncle first (largest first), a neighbour's never
+            own = [c for c in clusters if float(np.min(np.linalg.norm(
+                _at_most(peduncle, 2000)[:, None, :] - _at_most(c, 200)[None, :, :], axis=2))) <= 0.01]
+            clusters = own or clusters
         branch = None
         for c in clusters:
             branch = fit_branch_axis(c, cam, cfg, rng)
@@ -434,14 +594,16 @@ class Localizer:
         if branch["linearity"] < 0.6:
             return NoTarget(f"branch points are not line-like (linearity {branch['linearity']:.2f})")
         grasp = branch_grasp_point(tomato["center"], tomato["radius"], branch["point"], branch["axis"])
-        conf_t = min(1.0, tomato["inliers"] / 150.0) * max(0.0, 1.0 - tomato["rms"] / cfg.max_sphere_rms)
+        conf_t = _confidence(tomato, cfg)
         conf_b = min(1.0, branch["inliers"] / 80.0) * branch["linearity"]
         return Target(tomato_center=tomato["center"], tomato_radius=tomato["radius"], branch_point=grasp,
                       branch_axis=branch["axis"], confidence=float(np.sqrt(max(conf_t, 0) * max(conf_b, 0))),
                       details={"tomato": {k: v for k, v in tomato.items() if k != "center"},
                                "branch": {k: v for k, v in branch.items() if k not in ("point", "axis")},
-                               "tomato_candidates": len(good), "seen": seen,
+                               "tomato_candidates": len(pickable), "seen": seen,
                                "ripeness": tomato.get("ripeness"),
-                               # the peduncle as seen (m, at most 400 points): the next fruits of a
-                               # held truss are the ones hanging from it (`locate_on`)
-                               "peduncle_points": pts_b[np.linspace(0, len(pts_b) - 1, min(len(pts_b), 400)).astype(int)]})
+                               # the truss's peduncle as seen (m, at most 400 points): the next
+                               # fruits of a held truss are the ones hanging from it (`locate_on`)
+                               "peduncle_points": _at_most(peduncle if truss else near, 400),
+                               # its fruits as seen (`locate_on`'s memory of the truss)
+                               "truss_fruits": [_memo(f, _confidence(f, cfg)) for f in (truss or [tomato])]})

@@ -4,7 +4,8 @@ One look at the truss, then per fruit: approach (the branch arm keeps still wher
 peduncle), pick, a short retreat, and the tomato arm alone takes the fruit to the bin and comes
 back for the next. After each pick the camera looks again (a picked fruit changes what it sees
 and how the truss hangs) and the next fruit is chosen among those still hanging from the held
-peduncle:
+peduncle; a fruit an earlier look saw that this one cannot (behind the arm that holds the truss,
+or out of the frame) is still a candidate when none in view may be picked:
 
 - "top-down" (the default): the highest first. On a truss that is the one nearest the stem and
   the branch arm's hold, so the pick's bend and pull swing the truss least; fruits ripen from the
@@ -83,6 +84,16 @@ def _joined(q_arm: np.ndarray, arm: str, q_other: np.ndarray) -> np.ndarray:
     return q
 
 
+def _less(memory: list[dict], picked: np.ndarray) -> list[dict]:
+    """A truss's remembered fruits without the one at `picked` (m; the nearest within
+    `SKIP_RADIUS`)."""
+    if not memory:
+        return []
+    d = [float(np.linalg.norm(np.asarray(f["center"], float) - np.asarray(picked, float))) for f in memory]
+    k = int(np.argmin(d))
+    return [f for i, f in enumerate(memory) if i != k or d[k] > SKIP_RADIUS]
+
+
 def _half(q12: np.ndarray, arm: str) -> np.ndarray:
     k = 0 if arm == "left" else 1
     return np.asarray(q12, float)[6 * k: 6 * k + 6]
@@ -122,6 +133,8 @@ class TrussHarvester(Harvester):
         branch_arm = other_arm(tomato_arm)
         peduncle = target.details.get("peduncle_points", np.zeros((0, 3)))
         hold_point = np.asarray(target.branch_point, float)
+        # the truss's fruits as the looks saw them, less those picked (`Localizer.locate_on`)
+        memory = _less(target.details.get("truss_fruits", []), target.tomato_center)
         end = ("done", "no fruit left to pick")
         skip: list[np.ndarray] = []  # m: where fruits were tried and left (a failed attempt)
         left = 0  # later fruits that failed
@@ -138,7 +151,7 @@ class TrussHarvester(Harvester):
             try:
                 q, _, _ = self._joints()
                 tool = self.kin.tcp(tomato_arm, _half(q, tomato_arm))[:3, 3]
-                nxt = self._perceive_next(att, peduncle, hold_point, order, tool, skip)
+                nxt = self._perceive_next(att, peduncle, hold_point, order, tool, skip, memory)
                 if nxt is None:
                     res.seen_last = dict(att.phases.get("fruits_seen", {}))
                     break  # nothing left to pick: this look is not an attempt
@@ -147,6 +160,7 @@ class TrussHarvester(Harvester):
                 self._check_holding()
                 self._approach(att, nxt, path, held=branch_arm if self.cfg.stabilize else None)
                 self._check_holding()
+                memory = _less(nxt.details.get("truss_fruits", memory), nxt.tomato_center)
                 self._pick_and_bin(att, path)
                 att.outcome = "success"
             except AttemptFailed as exc:
@@ -202,9 +216,10 @@ class TrussHarvester(Harvester):
         return res
 
     def _perceive_next(self, att: Attempt, peduncle: np.ndarray, hold_point: np.ndarray, order: str,
-                       tool: np.ndarray, skip: list[np.ndarray] = ()):
+                       tool: np.ndarray, skip: list[np.ndarray] = (), memory: list[dict] = ()):
         """The next fruit on the held truss, or None when none is left to pick; fruits within
-        `SKIP_RADIUS` of a point in `skip` (m, where earlier attempts failed) are left."""
+        `SKIP_RADIUS` of a point in `skip` (m, where earlier attempts failed) are left; `memory`:
+        the truss's fruits as earlier looks saw them (one hidden now is still a candidate)."""
         t0 = self._enter("PERCEIVE", att)
         deadline = time.monotonic() + self.cfg.timeouts["PERCEIVE"]
         frame, mask, ripeness = self._look(att, deadline)
@@ -212,7 +227,7 @@ class TrussHarvester(Harvester):
         pick = tuple(self.cfg.pick) if ripeness is not None else None
         result = self._bounded(lambda: localizer.locate_on(frame.depth_mm, mask, peduncle, hold_point, ripeness,
                                                            pick, order=order, tool=tool, skip=skip,
-                                                           skip_radius=SKIP_RADIUS), deadline)
+                                                           skip_radius=SKIP_RADIUS, remembered=memory), deadline)
         seen = result.seen if isinstance(result, NoTarget) else result.details.get("seen", {})
         if seen:
             att.phases["fruits_seen"] = dict(seen)
@@ -224,6 +239,8 @@ class TrussHarvester(Harvester):
                       "hanging": result.details.get("hanging")}
         if result.details.get("ripeness"):
             att.target["ripeness"] = result.details["ripeness"]
+        if result.details.get("remembered"):
+            att.target["remembered"] = True  # hidden now: where an earlier look saw it
         self._perceived_at = frame.stamp
         return result
 

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rig.camera_server import CAMERA_TIMEOUT_S
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -59,9 +61,6 @@ def start_rig(ports: list[int], channel: str, seeds: tuple[int, int], *extra: st
     return proc, json.loads(ready)
 
 
-#: the rig's camera renders each frame in software (about 1 s here, more on a loaded machine): the
-#: service waits for it longer than for a real camera's next frame
-CAMERA_TIMEOUT_S = 8.0
 
 
 def service_config(path: Path, ports: list[int], channel: str, policy: Path, records: Path,

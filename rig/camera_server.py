@@ -23,6 +23,10 @@ from sim.scene import Scene
 from sim.sensor_noise import camera_colour, noisy_depth
 from sim.world import HarvestWorld
 
+#: s: the rig's camera renders each frame in software (about 1 s here, more on a loaded machine):
+#: its clients wait for it longer than for a real camera's next frame
+CAMERA_TIMEOUT_S = 8.0
+
 
 def _show(world: HarvestWorld, scene: Scene | None) -> None:
     """Put `scene` in `world` (None: an empty cell)."""

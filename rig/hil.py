@@ -36,7 +36,7 @@ from controller.task import DEFAULT_TASK
 from controller.truss_harvest import TrussHarvester
 from firmware_stubs.gripper import GripperNode
 from firmware_stubs.jaka import DualJakaEmulator, EmulatorConfig
-from rig.camera_server import CameraServer
+from rig.camera_server import CAMERA_TIMEOUT_S, CameraServer
 from sim.scene import Scene
 from sim.truss import PULL_M, TWIST_RAD, TrussPhysics
 from sim.world import HarvestWorld
@@ -309,7 +309,7 @@ class SimulatedRig:
         arms.startup()
         grippers = EndEffectorClient(BusConfig(channel=self.channel))
         grippers.wait_alive(2.0)
-        camera = SocketCamera("127.0.0.1", self.camera.port)
+        camera = SocketCamera("127.0.0.1", self.camera.port, timeout=CAMERA_TIMEOUT_S)
         warm_up()  # as the service does before READY: the first PERCEIVE pays no import
         self._controller = (arms, grippers, camera)
         self.world.tool_touches_truss = truss

@@ -13,8 +13,8 @@ from controller.camera_model import Intrinsics, look_at
 from controller.classes import CLASS_BRANCH, CLASS_TOMATO
 from sim.world import HarvestWorld
 
-DEFAULT_EYE = (0.15, 0.0, 0.75)  # m, robot frame: on the robot's mast between the arms
-DEFAULT_TARGET = (0.60, 0.0, 0.40)
+DEFAULT_EYE = (0.15, 0.0, 0.95)  # m, robot frame: on the robot's mast between the arms
+DEFAULT_TARGET = (0.60, 0.0, 0.26)
 
 
 @dataclass

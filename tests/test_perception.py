@@ -74,18 +74,61 @@ def test_bad_extrinsic_is_refused():
         Localizer(Intrinsics(), np.eye(3))
 
 
+def _rachis(y: float, z0: float, z1: float, x: float = 0.55) -> np.ndarray:
+    """Peduncle points (m) down a vertical rachis at (x, y), 2 mm apart."""
+    z = np.arange(z0, z1, 0.002)
+    return np.stack([np.full_like(z, x), np.full_like(z, y), z], axis=1)
+
+
+def _fit(y: float, z: float, stage: str | None = None, x: float = 0.55) -> dict:
+    """A fitted fruit (radius 3 cm) centred at (x, y, z), m."""
+    f = {"center": np.array([x, y, z]), "radius": 0.03, "inliers": 200, "rms": 0.001}
+    if stage:
+        f["ripeness"] = stage
+    return f
+
+
 def test_the_truss_in_front_of_the_robot_is_chosen_over_a_higher_one_beside_it():
     """Two trusses in view, each fruit hanging from its peduncle: the neighbour's 30 cm to the side
     hangs higher; the fruit chosen is the highest of the truss in front (smallest |y|)."""
     loc = Localizer(Intrinsics(640, 480, 615.0, 615.0, 320.0, 240.0), np.eye(4))
-
-    def fruit(x: float, y: float, z: float) -> dict:
-        return {"center": np.array([x, y, z]), "radius": 0.03, "inliers": 200, "rms": 0.001}
-
-    front = [fruit(0.55, 0.02, 0.30), fruit(0.56, -0.03, 0.22)]
-    side = [fruit(0.52, 0.32, 0.42), fruit(0.53, 0.30, 0.35)]
-    peduncles = np.array([f["center"] + (0.0, 0.0, 0.05) for f in front + side])
-    chosen = loc._choose(front + side, peduncles, np.zeros(3))
+    front = [_fit(0.035, 0.30), _fit(-0.035, 0.22)]
+    side = [_fit(0.335, 0.42), _fit(0.265, 0.35)]
+    peduncles = np.vstack([_rachis(0.0, 0.20, 0.36), _rachis(0.30, 0.33, 0.48)])
+    chosen = loc._choose(front + side, front + side, peduncles, np.zeros(3))
     assert chosen is front[0]
-    alone = loc._choose(side, peduncles, np.zeros(3))  # only the side truss in view: its highest fruit
+    alone = loc._choose(side, side, peduncles, np.zeros(3))  # only the side truss in view: its highest fruit
     assert alone is side[0]
+
+
+def test_the_truss_in_front_is_found_from_every_fruit_not_only_the_ripe_ones():
+    """The truss in front has one ripe fruit, low and 16 cm out to the side; its green fruits
+    hang nearer the robot's midplane. A neighbour's ripe fruit hangs higher, nearer the midplane
+    than the front truss's ripe one: the ripe fruit of the truss in front is chosen, and with no
+    ripe fruit on it, none is."""
+    loc = Localizer(Intrinsics(640, 480, 615.0, 615.0, 320.0, 240.0), np.eye(4))
+    green, ripe = _fit(-0.075, 0.34, "green"), _fit(-0.145, 0.28, "ripe")
+    green2 = _fit(-0.075, 0.22, "green")
+    neighbour = _fit(0.175, 0.42, "ripe")
+    fits = [green, ripe, green2, neighbour]
+    peduncles = np.vstack([_rachis(-0.11, 0.20, 0.42), _rachis(0.21, 0.40, 0.50)])
+    assert loc._choose(fits, [ripe, neighbour], peduncles, np.zeros(3)) is ripe
+    _, truss = loc._front_truss(fits, peduncles)
+    assert {id(f) for f in truss} == {id(green), id(ripe), id(green2)}
+    assert loc._choose([green, green2, neighbour], [neighbour], peduncles, np.zeros(3)) is None
+
+
+def test_the_peduncle_of_a_truss_leaves_out_the_neighbours_beside_it():
+    """Two trusses 0.3 m apart, each rachis seen in two pieces (a fruit hides the middle): the
+    chosen fruit's peduncle is both pieces of its own rachis, joined through the fruit that hangs
+    from both, and none of the neighbour's; its fruits are its own three."""
+    loc = Localizer(Intrinsics(640, 480, 615.0, 615.0, 320.0, 240.0), np.eye(4))
+    own = np.vstack([_rachis(0.0, 0.40, 0.50), _rachis(0.0, 0.26, 0.33)])  # a 7 cm gap at 0.33-0.40
+    other = np.vstack([_rachis(0.30, 0.40, 0.50), _rachis(0.30, 0.26, 0.33)])
+    top, middle, lower = _fit(0.035, 0.45), _fit(0.035, 0.365), _fit(0.035, 0.28)
+    beside = [_fit(0.335, 0.45), _fit(0.335, 0.365)]
+    ped, truss = loc.truss_peduncle(np.vstack([own, other]), top, [top, middle, lower, *beside])
+    assert len(ped) > 0
+    assert np.abs(ped[:, 1]).max() < 0.01  # none of the neighbour's rachis
+    assert ped[:, 2].min() < 0.28 and ped[:, 2].max() > 0.48  # both pieces of its own
+    assert sorted(map(id, truss)) == sorted(map(id, (top, middle, lower)))

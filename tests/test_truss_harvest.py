@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from controller.approach import ApproachController, ApproachLimits, Reading
+from controller.classes import CLASS_TOMATO, RIPENESS
 from controller.expert import hint_policy
 from controller.observation import ObservationBuilder
 from controller.perception import Localizer, NoTarget, Target
@@ -86,6 +87,44 @@ def test_the_next_fruit_hangs_from_the_held_peduncle(truss_frame):
     # nothing hangs from a peduncle somewhere else
     gone = loc.locate_on(depth, mask, ped + np.array([0.0, 0.0, 1.0]), first.branch_point)
     assert isinstance(gone, NoTarget) and "held truss" in gone.reason
+    # every fruit of it green: none to pick, and what was seen is the truss's fruits
+    green = np.where(mask == CLASS_TOMATO, RIPENESS.index("green"), -1)
+    unripe = loc.locate_on(depth, mask, ped, first.branch_point, green, ("ripe",))
+    assert isinstance(unripe, NoTarget) and "ripe enough" in unripe.reason and "held truss" in unripe.reason
+    assert set(unripe.seen) == {"green"} and 2 <= unripe.seen["green"] <= len(centres)
+    ripe = loc.locate_on(depth, mask, ped, first.branch_point, np.where(green >= 0, RIPENESS.index("ripe"), -1),
+                         ("ripe",))
+    assert isinstance(ripe, Target) and np.linalg.norm(ripe.tomato_center - top.tomato_center) < 1e-9
+
+
+def test_a_fruit_hidden_behind_the_arm_is_remembered_and_one_gone_is_not(truss_frame):
+    """After the first pick something near the camera (the arm holding the truss) hides every
+    other fruit: the truss's fruits as the first look saw them are still the candidates, the
+    highest first; where the camera sees through to the background instead, they are gone."""
+    scene, loc, depth, mask = truss_frame
+    first = loc.locate(depth, mask)
+    memory = first.details["truss_fruits"]
+    assert len(memory) >= 3 and all({"center", "radius", "ripeness", "confidence"} <= set(f) for f in memory)
+    rest = [f for f in memory if np.linalg.norm(f["center"] - first.tomato_center) > 0.03]
+    assert len(rest) == len(memory) - 1
+    tomato = mask == CLASS_TOMATO
+    hidden_d, hidden_m = depth.copy(), mask.copy()
+    hidden_d[tomato], hidden_m[tomato] = 250, 0  # mm: an arm 25 cm from the camera, no fruit in sight
+    nxt = loc.locate_on(hidden_d, hidden_m, first.details["peduncle_points"], first.branch_point, remembered=rest)
+    assert isinstance(nxt, Target), getattr(nxt, "reason", "")
+    assert nxt.details["remembered"] and nxt.details["hanging"] == 0
+    highest = max(rest, key=lambda f: f["center"][2])
+    assert np.allclose(nxt.tomato_center, highest["center"])
+    assert len(nxt.details["truss_fruits"]) == len(rest) and all(f["hidden"] for f in nxt.details["truss_fruits"])
+    gone_d = depth.copy()
+    gone_d[tomato] = 1900  # mm: the background behind them
+    gone = loc.locate_on(gone_d, hidden_m, first.details["peduncle_points"], first.branch_point, remembered=rest)
+    assert isinstance(gone, NoTarget)
+    # in plain view, the fruits seen now come first and the memory takes their new fits
+    seen = loc.locate_on(depth, mask, first.details["peduncle_points"], first.branch_point, remembered=rest,
+                         skip=[first.tomato_center])
+    assert isinstance(seen, Target) and not seen.details["remembered"]
+    assert not any(f.get("hidden") for f in seen.details["truss_fruits"])
 
 
 def _fruit(outcome: str, cause: str | None = None) -> dict:
