@@ -476,9 +476,11 @@ class Localizer:
         "radius" m, "ripeness", "confidence"; `Target.details["truss_fruits"]`). One the camera
         sees again (a fit within `remember_radius`) takes the new fit; one it no longer sees and
         cannot see through where it was (the arm holding the truss stands in front of it, or it
-        hangs out of the frame) is still there; one it sees through is gone. When no fruit in view
-        may be picked, the highest (or nearest) remembered one still there is the target
-        (details["remembered"] True). details["truss_fruits"] is the memory brought up to date."""
+        hangs out of the frame) is still there, moved as the fruits seen again moved; one it sees
+        through is gone. When no fruit in view may be picked, the highest (or nearest) remembered
+        one still there is the target (details["remembered"] True), unless a fruit at a stage not
+        in `pick` hangs against it (a remembered position could take one for the other).
+        details["truss_fruits"] is the memory brought up to date."""
         why = _validate(depth, mask, self.intr)
         if why:
             return NoTarget(why)
@@ -498,7 +500,8 @@ class Localizer:
         mine = [f for f in pickable if id(f) in ids]
         hanging = [f for f in mine if untried(f)]
         recalled = [] if hanging else [f for f in memory if f.get("hidden") and untried(f)
-                                       and (pick is None or f.get("ripeness") in pick)]
+                                       and (pick is None or (f.get("ripeness") in pick
+                                                             and not self._beside_other_stage(f, memory, pick)))]
         candidates = hanging or recalled
         if not candidates:
             if isinstance(found, NoTarget) and not on_truss:
@@ -517,19 +520,34 @@ class Localizer:
                                "tomato_candidates": len(candidates), "seen": seen, "ripeness": fruit.get("ripeness"),
                                "hanging": len(hanging), "remembered": not hanging, "truss_fruits": memory})
 
+    def _beside_other_stage(self, fruit: dict, memory: list[dict], pick: Sequence[str]) -> bool:
+        """A fruit of `memory` at a stage not in `pick` touches `fruit`, or nearly (their surfaces
+        within `remember_radius`): a remembered position could take one for the other."""
+        c = np.asarray(fruit["center"], float)
+        return any(f is not fruit and f.get("ripeness") not in pick
+                   and float(np.linalg.norm(np.asarray(f["center"], float) - c)) - fruit["radius"] - f["radius"]
+                   <= self.cfg.remember_radius for f in memory)
+
     def _remember(self, remembered: Sequence[dict], now: list[dict], depth: np.ndarray) -> list[dict]:
         """The memory of a truss's fruits brought up to date with the fits `now` on it (see
         `locate_on`): every fit now, and each remembered fruit no fit matches that the camera
-        cannot see through (marked "hidden")."""
+        cannot see through (marked "hidden"), moved by the median shift of the remembered fruits
+        seen again (the truss swings and sags as its fruits are picked)."""
         memory = [_memo(f, _confidence(f, self.cfg)) for f in now]
         d = depth_in_metres(depth)
+        shifts, hidden = [], []
         for r in remembered:
             c = np.asarray(r["center"], float)
-            if any(float(np.linalg.norm(f["center"] - c)) <= self.cfg.remember_radius for f in now):
-                continue
-            if not self._seen_through(r, d):
-                memory.append({**r, "center": c, "hidden": True})
-        return memory
+            gaps = [float(np.linalg.norm(f["center"] - c)) for f in now]
+            if gaps and min(gaps) <= self.cfg.remember_radius:
+                shifts.append(now[int(np.argmin(gaps))]["center"] - c)
+            elif not self._seen_through(r, d):
+                hidden.append({**r, "center": c, "hidden": True})
+        if shifts:  # the truss swung or sagged since: the hidden fruits moved with the ones seen
+            shift = np.median(np.array(shifts), axis=0)
+            for r in hidden:
+                r["center"] = r["center"] + shift
+        return memory + hidden
 
     def _seen_through(self, fruit: dict, d: np.ndarray) -> bool:
         """The camera sees past where `fruit` hangs: most valid depths inside its projected disk lie

@@ -54,6 +54,19 @@ def test_close_detach_release(rig):
     assert client.open("branch").width == pytest.approx(0.12, abs=1e-3)
 
 
+def test_a_fruit_that_slips_out_during_detach_fails_it_at_once(rig):
+    import threading
+
+    client, nodes = rig
+    nodes["tomato"].object_width = 0.10
+    client.close_on_object("tomato")
+    threading.Timer(0.1, nodes["tomato"].lose_object).start()
+    t0 = time.monotonic()
+    with pytest.raises(GripperError, match="slipped out"):
+        client.detach(timeout=5.0)
+    assert time.monotonic() - t0 < 1.0  # not the 5 s time-out
+
+
 def test_closing_on_nothing_is_an_error(rig):
     client, _ = rig
     with pytest.raises(GripperError, match="nothing"):

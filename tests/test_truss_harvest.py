@@ -116,6 +116,13 @@ def test_a_fruit_hidden_behind_the_arm_is_remembered_and_one_gone_is_not(truss_f
     highest = max(rest, key=lambda f: f["center"][2])
     assert np.allclose(nxt.tomato_center, highest["center"])
     assert len(nxt.details["truss_fruits"]) == len(rest) and all(f["hidden"] for f in nxt.details["truss_fruits"])
+    # a green fruit hangs against the highest: its remembered place could be either, so not it
+    staged = [{**f, "ripeness": "ripe"} for f in rest]
+    top = max(staged, key=lambda f: f["center"][2])
+    green = {**top, "ripeness": "green", "center": top["center"] + np.array([0.0, 2 * top["radius"] + 0.01, 0.0])}
+    careful = loc.locate_on(hidden_d, hidden_m, first.details["peduncle_points"], first.branch_point,
+                            pick=("ripe",), remembered=[*staged, green])
+    assert isinstance(careful, NoTarget) or not np.allclose(careful.tomato_center, top["center"])
     gone_d = depth.copy()
     gone_d[tomato] = 1900  # mm: the background behind them
     gone = loc.locate_on(gone_d, hidden_m, first.details["peduncle_points"], first.branch_point, remembered=rest)

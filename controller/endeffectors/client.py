@@ -126,8 +126,10 @@ class EndEffectorClient:
             raise GripperError(f"{node} gripper: cannot send {command}: {exc}") from None
         return seq
 
-    def execute(self, node: str, command: str, done: set[str], timeout: float, force_pct: int = 50) -> GripperState:
-        """Send `command` and wait until the gripper reports one of `done` for it; GripperError otherwise.
+    def execute(self, node: str, command: str, done: set[str], timeout: float, force_pct: int = 50,
+                fail: dict[str, str] | None = None) -> GripperState:
+        """Send `command` and wait until the gripper reports one of `done` for it; GripperError otherwise,
+        at once when it reports a state of `fail` (state → what that means) for it.
         A frame the node has not echoed within `RESEND_S` is sent again with the same seq (a frame
         lost on the bus must not fail the attempt; the node runs a repeated seq only once)."""
         if not self.alive(node):
@@ -146,6 +148,8 @@ class EndEffectorClient:
                     return self.state(node)
                 if g.seq_echo == seq and g.state == "FAULT":
                     raise GripperError(f"{node} gripper: {command} failed with fault {g.fault}")
+                if g.seq_echo == seq and fail and g.state in fail:
+                    raise GripperError(f"{node} gripper: {fail[g.state]} during {command} (state {g.state})")
                 if not self.alive(node):
                     raise GripperError(f"{node} gripper: node lost during {command}")
                 left = deadline - time.monotonic()
@@ -165,7 +169,10 @@ class EndEffectorClient:
         return self.execute(node, "OPEN", {"OPEN"}, timeout)
 
     def detach(self, timeout: float = 3.0) -> GripperState:
-        return self.execute("tomato", "DETACH", {"DETACHED"}, timeout)
+        """Twist the held fruit off; a fruit that slips out of the jaws on the way (they close on
+        empty) fails at once, not at the time-out."""
+        return self.execute("tomato", "DETACH", {"DETACHED"}, timeout,
+                            fail={"CLOSED_EMPTY": "the fruit slipped out", "CLOSING": "the fruit slipped out"})
 
     def reset(self, node: str, timeout: float = 1.0) -> GripperState:
         s = self.execute(node, "RESET", {"OPEN", "HOLDING", "CLOSED_EMPTY"}, timeout)
