@@ -599,8 +599,8 @@ class Localizer:
             return NoTarget(f"only {len(near)} branch points near the tomato")
         clusters = _clean(near, cfg, cfg.branch_voxel)
         if truss and len(peduncle):  # the truss's own peduncle first (largest first), a neighbour's never
-            own = [c for c in clusters if float(np.min(np.linalg.norm(
-                _at_most(peduncle, 2000)[:, None, :] - _at_most(c, 200)[None, :, :], axis=2))) <= 0.01]
+            cells = {tuple(k) for k in np.floor(peduncle / 0.01).astype(int)}  # 1 cm cells it covers
+            own = [c for c in clusters if any(tuple(k) in cells for k in np.floor(c / 0.01).astype(int))]
             clusters = own or clusters
         branch = None
         for c in clusters:
