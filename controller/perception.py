@@ -458,8 +458,7 @@ class Localizer:
         if not len(peduncle):
             return []
         sub = peduncle[:: max(1, len(peduncle) // 3000)]
-        return [f for f in fits if float(np.min(np.linalg.norm(sub - f["center"], axis=1))) - f["radius"]
-                <= self.cfg.attach_radius]
+        return [f for f in fits if _gap(sub, f) <= self.cfg.attach_radius]
 
     def locate_on(self, depth: np.ndarray, mask: np.ndarray, peduncle: np.ndarray, grasp: np.ndarray,
                   ripeness: np.ndarray | None = None, pick: Sequence[str] | None = None,
