@@ -253,13 +253,11 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
 def _stages(fits: list[dict], ripeness: np.ndarray | None, shape: tuple, stage_of) -> dict[str, int]:
     """Sets each fit's "ripeness" (`stage_of(fit, ripeness)`, "unknown" when none) and returns the
     fits per stage; {} without a ripeness map of the mask's `shape`."""
-    seen: dict[str, int] = {}
     if ripeness is None or ripeness.shape != shape:
-        return seen
+        return {}
     for f in fits:
         f["ripeness"] = stage_of(f, ripeness) or "unknown"
-        seen[f["ripeness"]] = seen.get(f["ripeness"], 0) + 1
-    return seen
+    return _count(fits)
 
 
 def _count(fits: list[dict]) -> dict[str, int]:
