@@ -209,6 +209,8 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
         "truss_order": Key(str, "top-down", "truss mode: the order of the picks (top-down: the highest fruit first; "
                            "nearest: the one nearest the tomato gripper)", one_of("top-down", "nearest")),
         "truss_max_fruits": Key(int, 8, "truss mode: the most fruits one truss may give", rng(1, 30)),
+        "truss_first_tries": Key(int, 2, "truss mode: tries at a truss's first fruit (a failed try backs both arms "
+                                 "out home, and the next starts from a fresh look)", rng(1, 5)),
         "truss_max_failures": Key(int, 2, "truss mode: later fruits that may fail (each left, the tomato arm backing "
                                   "out alone) before the truss ends", rng(0, 30)),
         "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin and home "

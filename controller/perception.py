@@ -14,6 +14,7 @@ occluded fruit), ties to the nearest. Every result has a confidence; a poor fit 
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -62,6 +63,16 @@ class PerceptionConfig:
     #: m: a fruit seen again this near where an earlier look saw it is that fruit (a truss sways
     #: when a fruit is picked from it)
     remember_radius: float = 0.04
+    #: m: the grasp point is refitted on the branch points this near it (the peduncle's grasp
+    #: segment; the first line is fitted where the truss's peduncle shows most, often the rachis
+    #: below, whose bend tilts the line's far end off the segment)
+    grasp_refit_radius: float = 0.05
+    grasp_refit_iters: int = 2
+    #: rad: a refitted line this far from the first is another branch (the stem), and is not taken
+    grasp_refit_max_angle: float = math.radians(30.0)
+    #: m: nor one whose distance to the fruit differs by more than this from the first line's (the
+    #: fruit hangs from the grasp segment's lower end, so both pass it at the same distance)
+    grasp_refit_gap_tol: float = 0.015
     ransac_iters: int = 200  # sphere hypotheses
     line_iters: int = 100  # branch-line hypotheses
     seed: int = 0
@@ -248,6 +259,31 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
     extent = float(along.max() - along.min())
     return {"point": point, "axis": axis, "inliers": int(best_in.sum()), "points": n, "length": extent,
             "linearity": float(s[0] / max(s.sum(), 1e-12))}
+
+
+def _off_line(point: np.ndarray, on: np.ndarray, axis: np.ndarray) -> float:
+    """Distance (m) of `point` from the line through `on` along unit `axis`."""
+    v = np.asarray(point, float) - on
+    return float(np.linalg.norm(v - (v @ axis) * axis))
+
+
+def refit_grasp(grasp: np.ndarray, axis: np.ndarray, points: np.ndarray, tomato: dict, cam: np.ndarray,
+                cfg: PerceptionConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The grasp point (m) and branch axis refitted on the branch `points` around `grasp`, up to
+    `cfg.grasp_refit_iters` times; a refit that finds no line there, or one that is not the same
+    branch (`grasp_refit_max_angle`, `grasp_refit_gap_tol`), keeps what it has."""
+    gap = _off_line(tomato["center"], grasp, axis)
+    for _ in range(cfg.grasp_refit_iters):
+        near = points[np.linalg.norm(points - grasp, axis=1) < cfg.grasp_refit_radius]
+        line = fit_branch_axis(near, cam, cfg, rng)
+        if line is None or line["linearity"] < 0.6:
+            break
+        if float(np.arccos(min(1.0, abs(float(line["axis"] @ axis))))) > cfg.grasp_refit_max_angle or \
+                abs(_off_line(tomato["center"], line["point"], line["axis"]) - gap) > cfg.grasp_refit_gap_tol:
+            break
+        grasp = branch_grasp_point(tomato["center"], tomato["radius"], line["point"], line["axis"])
+        axis = line["axis"]
+    return grasp, axis
 
 
 def _stages(fits: list[dict], ripeness: np.ndarray | None, shape: tuple, stage_of) -> dict[str, int]:
@@ -609,10 +645,11 @@ class Localizer:
         if branch["linearity"] < 0.6:
             return NoTarget(f"branch points are not line-like (linearity {branch['linearity']:.2f})")
         grasp = branch_grasp_point(tomato["center"], tomato["radius"], branch["point"], branch["axis"])
+        grasp, axis = refit_grasp(grasp, branch["axis"], near, tomato, cam, cfg, rng)
         conf_t = _confidence(tomato, cfg)
         conf_b = min(1.0, branch["inliers"] / 80.0) * branch["linearity"]
         return Target(tomato_center=tomato["center"], tomato_radius=tomato["radius"], branch_point=grasp,
-                      branch_axis=branch["axis"], confidence=float(np.sqrt(max(conf_t, 0) * max(conf_b, 0))),
+                      branch_axis=axis, confidence=float(np.sqrt(max(conf_t, 0) * max(conf_b, 0))),
                       details={"tomato": {k: v for k, v in tomato.items() if k != "center"},
                                "branch": {k: v for k, v in branch.items() if k not in ("point", "axis")},
                                "tomato_candidates": len(pickable), "seen": seen,

@@ -45,6 +45,9 @@ ORDERS = ("top-down", "nearest")
 #: where a later fruit's failure leaves the truss going on (the tomato arm backs out alone); a
 #: failure elsewhere (the bin, a lost hold, a stop) ends the truss
 _GO_ON_AFTER = ("APPROACH", "PICK", "RETREAT")
+#: where a failed first fruit is tried again from home (a fresh look may see what the first
+#: missed: a truss swung by the branch gripper, a grasp point refitted)
+_TRY_FIRST_AGAIN = ("APPROACH", "STABILIZE", "PICK", "RETREAT")
 NEAR_PLANT_M = 0.12  # m: how far from the truss the ways back keep the approach's own pace
 SKIP_RADIUS = 0.03  # m: a fruit seen this near where an attempt failed is that fruit, and is left
 
@@ -112,22 +115,27 @@ class TrussHarvester(Harvester):
         order = self.cfg.truss_order
         res = TrussHarvest(truss_id=truss_id, order=order)
         t_start = time.monotonic()
-        first = Attempt(scene_id=f"{truss_id}/1", models=self.models, phases={"truss_id": truss_id})
-        res.fruits.append(first)
-        branch_path: list[np.ndarray] = []  # both arms, home → the hold (the first approach)
-        try:
-            target = self._reach(first, branch_path)
-            self._pick_and_bin(first, branch_path)
-            first.outcome = "success"
-        except AttemptFailed as exc:
-            res.seen = dict(first.phases.get("fruits_seen", {}))
-            self._failed(first, exc)
-            way = branch_path
-            if exc.state not in ("PREPARE", "PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE"):
-                # the arms have parted (the tomato arm on its way to the bin): each its own way
-                way = self._way_back(branch_path, branch_path, first.tomato_arm)
-            res.recovery = first.phases["recovery"] = self._recover(way)
-            return self._end(res, "failed", f"{exc.state}: {exc.cause}", t_start)
+        while True:  # the first fruit: tried again from home, with a fresh look, when a try fails
+            first = Attempt(scene_id=f"{truss_id}/{len(res.fruits) + 1}", models=self.models,
+                            phases={"truss_id": truss_id})
+            res.fruits.append(first)
+            branch_path: list[np.ndarray] = []  # both arms, home → the hold (the first approach)
+            try:
+                target = self._reach(first, branch_path)
+                self._pick_and_bin(first, branch_path)
+                first.outcome = "success"
+                break
+            except AttemptFailed as exc:
+                res.seen = dict(first.phases.get("fruits_seen", {}))
+                self._failed(first, exc)
+                way = branch_path
+                if exc.state not in ("PREPARE", "PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE"):
+                    # the arms have parted (the tomato arm on its way to the bin): each its own way
+                    way = self._way_back(branch_path, branch_path, first.tomato_arm)
+                res.recovery = first.phases["recovery"] = self._recover(way)
+                if not self._try_again(exc, res):
+                    return self._end(res, "failed", f"{exc.state}: {exc.cause}", t_start)
+                log.info("%s: the first fruit is tried again (%s: %s)", truss_id, exc.state, exc.cause)
         res.seen = dict(first.phases.get("fruits_seen", {}))
         tomato_arm = first.tomato_arm
         branch_arm = other_arm(tomato_arm)
@@ -202,6 +210,14 @@ class TrussHarvester(Harvester):
             hold = _half(branch_path[-1], branch_arm)
             way += [_joined(_half(p, tomato_arm), tomato_arm, hold) for p in tomato_path]
         return way
+
+    def _try_again(self, exc: AttemptFailed, res: TrussHarvest) -> bool:
+        """Whether a truss's first fruit, whose try just failed, is tried again: the failure came
+        after the arms moved and before the fruit was in the bin, both arms are back home, nothing
+        asks the harvest to stop, and `cfg.truss_first_tries` are not used up."""
+        return exc.state in _TRY_FIRST_AGAIN and res.recovery == "home" and \
+            len(res.fruits) < self.cfg.truss_first_tries and \
+            not (self.stop_requested or self.home_requested or self.pause_requested())
 
     def _failed(self, att: Attempt, exc: AttemptFailed) -> None:
         att.outcome, att.failure_state, att.failure_cause = "failed", exc.state, exc.cause
@@ -325,7 +341,7 @@ class TrussHarvester(Harvester):
         self.on_status("RELEASE")
         self._gripper(lambda: self.grippers.open("branch"))
         q, _, _ = self._joints()
-        tomato_arm = res.fruits[0].tomato_arm
+        tomato_arm = res.fruits[-1].tomato_arm  # the first fruit may have taken tries
         branch_arm = other_arm(tomato_arm)
         here = _half(q, tomato_arm)
         back = [_joined(_half(p, branch_arm), branch_arm, here) for p in reversed(branch_path)]

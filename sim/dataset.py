@@ -201,6 +201,9 @@ class FrameRenderer:
             truth["fruits"] = [{"center": list(f.center), "radius": f.radius, "ripeness": f.ripeness}
                                for f in scene.truss.fruits]
             truth["target"] = scene.truss.target
+            # the peduncle's straight grasp segment, from the bend below the junction down to the
+            # first fruit's knuckle (m): where a branch gripper may close
+            truth["grasp_segment"] = [list(scene.truss.peduncle[1]), list(scene.truss.peduncle[2])]
         truth["instances"] = self._instance_table(frame, scene, ripeness)
         return Sample(seed=int(seed), frame=frame, truth=truth, appearance=app)
 

@@ -26,6 +26,13 @@ ON_TRUSS_M = 0.02
 DEFAULT_SEGMENTER = MODELS / "segmenter.onnx"
 
 
+def off_segment(point, a, b) -> float:
+    """Distance (m) of `point` from the segment a-b (m)."""
+    p, a, b = (np.asarray(v, float) for v in (point, a, b))
+    t = float(np.clip((p - a) @ (b - a) / max(float((b - a) @ (b - a)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * (b - a))))
+
+
 def _pct(v) -> dict:
     """The evaluation summary (median, p95, max, mean) plus p50 and p99; {} for no values."""
     v = np.asarray(v, float)
@@ -81,7 +88,7 @@ def bench_perception(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, pr
     from tqdm import tqdm
 
     seg = OnnxSegmenter(model) if mask_source == "segmenter" else None
-    rec: dict[str, list] = {k: [] for k in ("tomato_mm", "branch_mm", "radius_mm", "seg_ms", "geo_ms", "dist",
+    rec: dict[str, list] = {k: [] for k in ("tomato_mm", "branch_mm", "off_segment_mm", "radius_mm", "seg_ms", "geo_ms", "dist",
                                             "visible", "total_ms")}
     failures: dict[str, int] = {}
     chose_target = on_truss = 0
@@ -116,6 +123,8 @@ def bench_perception(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, pr
             rec["tomato_mm"].append(1e3 * err[k])
             if target:
                 rec["branch_mm"].append(1e3 * float(np.linalg.norm(res.branch_point - t["branch_point"])))
+            if "grasp_segment" in t and err[k] < ON_TRUSS_M:  # any fruit of the truss: its one grasp segment
+                rec["off_segment_mm"].append(1e3 * off_segment(res.branch_point, *t["grasp_segment"]))
             rec["radius_mm"].append(1e3 * abs(res.tomato_radius - fruits[k]["radius"]))
             rec["dist"].append(t["tomato_distance"])
             rec["visible"].append(visible_fraction(s))
@@ -127,6 +136,8 @@ def bench_perception(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, pr
         "located": len(rec["tomato_mm"]), "chose_scene_target": chose_target,
         "chose_a_fruit_of_the_scene_truss": on_truss, "no_target": failures,
         "tomato_center_error_mm": _pct(tom), "branch_point_error_mm": _pct(rec["branch_mm"]),
+        "branch_point_off_grasp_segment_mm": _pct(rec["off_segment_mm"]),
+        "branch_point_off_grasp_segment_over_10mm": int((np.asarray(rec["off_segment_mm"]) > 10).sum()),
         "radius_error_mm": _pct(rec["radius_mm"]),
         "tomato_center_error_mm_0.4_0.8m": _pct(tom[band]) if band.any() else {},
         "frames_in_0.4_0.8m": int(band.sum()),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from controller.camera_model import Intrinsics, backproject
-from controller.perception import Localizer, NoTarget, Target
+from controller.perception import Localizer, NoTarget, PerceptionConfig, Target, refit_grasp
 from sim.camera import CameraConfig, depth_to_mm16, render
 
 
@@ -132,3 +132,46 @@ def test_the_peduncle_of_a_truss_leaves_out_the_neighbours_beside_it():
     assert np.abs(ped[:, 1]).max() < 0.01  # none of the neighbour's rachis
     assert ped[:, 2].min() < 0.28 and ped[:, 2].max() > 0.48  # both pieces of its own
     assert sorted(map(id, truss)) == sorted(map(id, (top, middle, lower)))
+
+
+def _rod(start: np.ndarray, direction: np.ndarray, length: float, radius: float = 0.006) -> np.ndarray:
+    """Surface points (m) of a rod: the half facing a camera at -x, 3 mm apart along it."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    u = np.cross(d, [0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.cross(d, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(d, u)
+    pts = []
+    for t in np.arange(0.0, length, 0.003):
+        for a in np.linspace(-1.2, 1.2, 7):
+            n = np.cos(a) * u + np.sin(a) * w
+            n = n if n[0] <= 0 else -n  # the side towards the camera
+            pts.append(start + t * d + radius * n)
+    return np.array(pts)
+
+
+def test_the_grasp_point_is_refitted_on_the_grasp_segment_not_the_rachis_below():
+    """The first line, fitted on the rachis below the first fruit, leans 12° off the grasp
+    segment, and 12 cm up its far end misses the segment by 3 cm: the refit on the points around
+    it puts the grasp point on the segment's axis; a stem crossing there at 45° is not taken."""
+    cfg = PerceptionConfig()
+    up = np.array([0.35, 0.0, 0.94])
+    up /= np.linalg.norm(up)
+    knuckle = np.array([0.55, 0.0, 0.30])
+    segment = _rod(knuckle, up, 0.16)
+    fruit = {"center": knuckle + np.array([0.0, 0.05, -0.03]), "radius": 0.03}
+    tilt = np.array([0.14, 0.0, 0.99])
+    tilt /= np.linalg.norm(tilt)  # 12° off the segment
+    first = knuckle + 0.15 * tilt
+    cam, rng = np.array([0.0, 0.0, 0.5]), np.random.default_rng(0)
+
+    def off_axis(p: np.ndarray) -> float:
+        v = p - knuckle
+        return float(np.linalg.norm(v - (v @ up) * up))
+
+    assert off_axis(first) > 0.025
+    grasp, axis = refit_grasp(first, tilt, segment, fruit, cam, cfg, rng)
+    assert off_axis(grasp) < 0.008  # the segment's surface is 6 mm from its axis
+    assert float(axis @ up) > np.cos(np.radians(7.0))  # was 12° off
+    stem = _rod(first - 0.08 * np.array([0.0, 0.7071, 0.7071]), [0.0, 0.7071, 0.7071], 0.16)
+    same, axis2 = refit_grasp(first, tilt, stem, fruit, cam, cfg, rng)
+    assert np.allclose(same, first) and np.allclose(axis2, tilt)

@@ -221,6 +221,52 @@ def test_a_truss_harvest_on_the_rig_picks_and_brings_both_arms_home():
         rig.close()
 
 
+def test_a_first_fruit_that_fails_is_tried_again_from_home_with_a_fresh_look():
+    """The first fruit's approach meets a protective stop: both arms back out home, and the fruit
+    is tried again from a fresh look (`truss_first_tries`), and picked; with one try the truss
+    ends there."""
+    import dataclasses
+    import threading
+
+    from rig.hil import SimulatedRig, hil_harvest_config
+    from sim.scenebank import load_or_sample
+
+    scene = load_or_sample([1_000_000])[0]
+    rig = SimulatedRig()
+    try:
+        for tries in (2, 1):
+            cfg = dataclasses.replace(hil_harvest_config(), truss_first_tries=tries)
+            h = rig.connect_controller(hint_policy(), config=cfg, truss=True)
+            rig.load(scene)
+            time.sleep(0.1)
+            arm = rig.emu.left if scene.tomato_arm == "left" else rig.emu.right
+
+            def stop_first_approach() -> None:
+                deadline = time.monotonic() + 60
+                while h.state != "APPROACH" and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                time.sleep(0.3)
+                arm.inject("protective_stop")
+
+            threading.Thread(target=stop_first_approach, daemon=True).start()
+            res = h.harvest_truss("t")
+            outcomes = [(a.outcome, a.failure_state, a.phases.get("recovery")) for a in res.fruits]
+            assert outcomes[0] == ("failed", "APPROACH", "home"), outcomes
+            if tries == 2:
+                assert len(res.fruits) == 2 and res.fruits[1].outcome == "success", outcomes
+                assert res.outcome == "done" and res.picked == 1 and rig.picked
+                assert [a.scene_id for a in res.fruits] == ["t/1", "t/2"]
+            else:
+                assert len(res.fruits) == 1 and res.outcome == "failed" and not rig.picked, outcomes
+            assert np.abs(rig.emu.shared.q - DEFAULT_MODEL.home_dual()).max() < np.radians(2.0)
+            rig._controller[0].leave_servo()
+            for part in rig._controller:
+                part.close()
+            del rig._controller
+    finally:
+        rig.close()
+
+
 def test_the_way_back_starts_behind_where_the_arms_stopped():
     from controller.harvester import backout_path
 
