@@ -3,8 +3,9 @@
 Phases, in order (`Phase`):
 - POLICY: the learned policy's joint deltas, until the *commanded* pose puts both TCPs within
   `stop_radius` of their targets (the training environment's own termination);
-- CLOSE_IN: the IK-hint expert brings each TCP within `close_in_radius` (at most
-  `close_in_cycles` cycles): the policy stops at 2 cm, which leaves no margin for perception error;
+- CLOSE_IN: the IK-hint expert brings the tomato TCP within `close_in_radius` and the branch TCP
+  within `branch_close_in_radius` (at most `close_in_cycles` cycles): the policy stops at 2 cm,
+  which leaves no margin for perception error;
 - HOLD: the command stays put while the arms come to rest; the measured joints must reach it
   within `arrive_tol`;
 - DONE (arrived) or HALTED (the safety guard's first halt, streamed as a deceleration).
@@ -43,11 +44,14 @@ class Phase(enum.Enum):
 @dataclass
 class ApproachLimits:
     """When each phase ends (m, rad, cycles): `stop_radius` is the training environment's success
-    radius; `close_in_radius` leaves margin for the perception error (docs/operations.md)."""
+    radius; `close_in_radius` leaves margin for the perception error (docs/operations.md), and
+    `branch_close_in_radius` is the branch arm's: the peduncle is 8-15 mm thick, so jaws centred
+    1 cm off its axis close beside it."""
 
     stop_radius: float = DEFAULT_TASK.success_radius
     close_in_radius: float = 0.010
-    close_in_cycles: int = 15
+    branch_close_in_radius: float = 0.005
+    close_in_cycles: int = 30
     arrive_tol: float = math.radians(0.3)
 
 
@@ -115,7 +119,7 @@ class ApproachController:
                 return np.full(12, np.nan)
             return self.builder.action_to_delta(self.policy(obs), self.tomato_arm)
         if self.phase is Phase.CLOSE_IN:
-            a, _ = close_in_action(self.builder, q_obs, self.targets, self.limits.close_in_radius)
+            a, _ = close_in_action(self.builder, q_obs, self.targets, self._close_in_radii())
             return a * self.builder.task.dq_max
         return np.zeros(12)  # arrived: hold the commanded pose while the arms come to rest
 
@@ -135,6 +139,17 @@ class ApproachController:
         kin = self.builder.kin
         return [float(np.linalg.norm(kin.tcp(arm, q12[6 * k: 6 * k + 6])[:3, 3] - self.targets[arm]))
                 for k, arm in enumerate(("left", "right"))]
+
+    def _close_in_radii(self) -> dict[str, float]:
+        """Each arm's close-in radius (m): the tomato arm's and the branch arm's."""
+        lim = self.limits
+        return {arm: lim.close_in_radius if arm == self.tomato_arm else lim.branch_close_in_radius
+                for arm in ("left", "right")}
+
+    def _closed_in(self, q12: np.ndarray) -> bool:
+        """Both TCPs within their close-in radii at joints `q12`."""
+        radii = self._close_in_radii()
+        return all(d <= radii[arm] for d, arm in zip(self.tcp_distances(q12), ("left", "right")))
 
     def _tcp_error(self, q12: np.ndarray) -> float:
         """The larger TCP distance to its target at joints `q12` (m)."""
@@ -197,7 +212,7 @@ class ApproachController:
                 self.phase = Phase.CLOSE_IN
             elif self.phase is Phase.CLOSE_IN:
                 self.close_in_cycles += 1
-            if self.phase is Phase.CLOSE_IN and (err <= lim.close_in_radius
+            if self.phase is Phase.CLOSE_IN and (self._closed_in(q_target)
                                                  or self.close_in_cycles >= lim.close_in_cycles):
                 self.phase, self.goal = Phase.HOLD, q_target.copy()
         elif self.phase is Phase.HOLD and self.smoother.stopped and np.abs(q_meas - self.goal).max() < lim.arrive_tol:

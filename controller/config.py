@@ -211,8 +211,10 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
         "truss_max_fruits": Key(int, 8, "truss mode: the most fruits one truss may give", rng(1, 30)),
         "truss_first_tries": Key(int, 2, "truss mode: tries at a truss's first fruit (a failed try backs both arms "
                                  "out home, and the next starts from a fresh look)", rng(1, 5)),
-        "truss_max_failures": Key(int, 2, "truss mode: later fruits that may fail (each left, the tomato arm backing "
-                                  "out alone) before the truss ends", rng(0, 30)),
+        "truss_fruit_tries": Key(int, 2, "truss mode: tries at each later fruit (a failed try backs the tomato arm "
+                                 "out alone to the bin; the fruit is left after the last)", rng(1, 5)),
+        "truss_max_failures": Key(int, 3, "truss mode: failed tries at later fruits (the tomato arm backing out "
+                                  "alone each time) before the truss ends", rng(0, 30)),
         "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin and home "
                                   "(deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
     },

@@ -34,14 +34,16 @@ def hint_policy(layout: str = "relative", source: str = "hint") -> Policy:
 
 
 def close_in_action(builder: ObservationBuilder, q12: np.ndarray, targets: dict[str, np.ndarray],
-                    radius: float) -> tuple[np.ndarray, bool]:
+                    radius: float | dict[str, float]) -> tuple[np.ndarray, bool]:
     """The close-in step after the policy's arrival: the IK hint (action units, *model* order) for
-    each arm still farther than `radius` (m) from its target, zero for an arm already there.
+    each arm still farther than `radius` (m; or per arm, "left"/"right") from its target, zero for
+    an arm already there.
     `targets` maps "left"/"right" to a point (m, robot frame). Returns (action, both_inside)."""
     a, inside = np.zeros(12), True
     for k, arm in enumerate(("left", "right")):
         q6 = np.asarray(q12[6 * k: 6 * k + 6], dtype=float)
-        if np.linalg.norm(builder.kin.tcp(arm, q6)[:3, 3] - targets[arm]) > radius:
+        r = radius[arm] if isinstance(radius, dict) else radius
+        if np.linalg.norm(builder.kin.tcp(arm, q6)[:3, 3] - targets[arm]) > r:
             a[6 * k: 6 * k + 6] = builder.ik_hint(arm, q6, targets[arm])
             inside = False
     return a, inside

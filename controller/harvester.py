@@ -67,13 +67,14 @@ class HarvestConfig:
     min_confidence: float = 0.2
     #: a whole truss (controller/truss_harvest.py; config `harvest.truss_*`): the order the fruits
     #: are picked in ("top-down" | "nearest"), the most fruits one truss may give, how many later
-    #: fruits may fail (each left) before the truss ends, the tries at its first fruit (each from
-    #: home with a fresh look), and the joint speed (rad/s, at most the
+    #: fruits may fail before the truss ends, the tries at its first fruit (each from home with a
+    #: fresh look) and at each later one (then it is left), and the joint speed (rad/s, at most the
     #: arms' rating) of the ways back to the bin and home
     truss_order: str = "top-down"
     truss_max_fruits: int = 8
-    truss_max_failures: int = 2
+    truss_max_failures: int = 3
     truss_first_tries: int = 2
+    truss_fruit_tries: int = 2
     return_speed: float = math.radians(90)
     rate_hz: float = DEFAULT_TASK.rate_hz
     realtime: bool = False

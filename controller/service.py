@@ -315,6 +315,7 @@ def main(argv: list[str] | None = None) -> int:
                            truss_max_fruits=cfg["harvest"]["truss_max_fruits"],
                            truss_max_failures=cfg["harvest"]["truss_max_failures"],
                            truss_first_tries=cfg["harvest"]["truss_first_tries"],
+                           truss_fruit_tries=cfg["harvest"]["truss_fruit_tries"],
                            return_speed=math.radians(cfg["harvest"]["return_speed_deg_s"]),
                            tracking=TrackingLimits.from_config(cfg["tracking"]))
         wd = Watchdog()

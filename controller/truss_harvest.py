@@ -16,10 +16,12 @@ or out of the frame) is still a candidate when none in view may be picked:
 The bin is at the tomato arm's home (clear of the camera's view; the single-fruit attempt drops
 there too): only the tomato arm goes there, at `return_speed`, and comes back. The branch arm's
 hold stays unchanged from the first pick to the last; a lost hold ends the truss. A later
-fruit that fails on its approach, pick or retreat is left: the tomato arm alone backs out to the
-bin, the hold stays, and the truss goes on with the next fruit (at most
-`truss_max_failures` fruits so left). Any other failure ends the truss: both grippers open and
-both arms back out along their recorded paths (`Harvester._recover`), and the record says which
+fruit that fails on its approach, pick or retreat: the tomato arm alone backs out to the bin, the
+hold stays, and the truss goes on from a fresh look; the fruit is tried again, and left after
+`truss_fruit_tries` failed tries (at most `truss_max_failures` failed tries a truss). The first
+fruit that fails after the arms moved: both arms back out home and it is tried again from a
+fresh look (`truss_first_tries`). Any other failure ends the truss: both grippers open and both
+arms back out along their recorded paths (`Harvester._recover`), and the record says which
 fruits were picked before it. Every motion goes through the same safety guard and smoother.
 """
 
@@ -49,7 +51,7 @@ _GO_ON_AFTER = ("APPROACH", "PICK", "RETREAT")
 #: missed: a truss swung by the branch gripper, a grasp point refitted)
 _TRY_FIRST_AGAIN = ("APPROACH", "STABILIZE", "PICK", "RETREAT")
 NEAR_PLANT_M = 0.12  # m: how far from the truss the ways back keep the approach's own pace
-SKIP_RADIUS = 0.03  # m: a fruit seen this near where an attempt failed is that fruit, and is left
+SKIP_RADIUS = 0.03  # m: a fruit seen this near where an attempt failed is that fruit
 
 
 @dataclass
@@ -95,6 +97,14 @@ def _less(memory: list[dict], picked: np.ndarray) -> list[dict]:
     d = [float(np.linalg.norm(np.asarray(f["center"], float) - np.asarray(picked, float))) for f in memory]
     k = int(np.argmin(d))
     return [f for i, f in enumerate(memory) if i != k or d[k] > SKIP_RADIUS]
+
+
+def tried_out(failed: list[np.ndarray], tries: int) -> list[np.ndarray]:
+    """Where fruits were tried `tries` times and failed each time (m): of the points in `failed`
+    (one per failed try), those with at least `tries` of them within `SKIP_RADIUS` (the same
+    fruit, swung a little between the looks)."""
+    pts = np.asarray(failed, float).reshape(-1, 3)
+    return [p for p in pts if int((np.linalg.norm(pts - p, axis=1) <= SKIP_RADIUS).sum()) >= tries]
 
 
 def _half(q12: np.ndarray, arm: str) -> np.ndarray:
@@ -144,7 +154,7 @@ class TrussHarvester(Harvester):
         # the truss's fruits as the looks saw them, less those picked (`Localizer.locate_on`)
         memory = _less(target.details.get("truss_fruits", []), target.tomato_center)
         end = ("done", "no fruit left to pick")
-        skip: list[np.ndarray] = []  # m: where fruits were tried and left (a failed attempt)
+        failed: list[np.ndarray] = []  # m: where later fruits were tried and failed
         left = 0  # later fruits that failed
         while res.picked < self.cfg.truss_max_fruits:
             if self.stop_requested:
@@ -159,6 +169,7 @@ class TrussHarvester(Harvester):
             try:
                 q, _, _ = self._joints()
                 tool = self.kin.tcp(tomato_arm, _half(q, tomato_arm))[:3, 3]
+                skip = tried_out(failed, self.cfg.truss_fruit_tries)
                 nxt = self._perceive_next(att, peduncle, hold_point, order, tool, skip, memory)
                 if nxt is None:
                     res.seen_last = dict(att.phases.get("fruits_seen", {}))
@@ -183,7 +194,7 @@ class TrussHarvester(Harvester):
                     att.phases["recovery"] = self._recover_tomato_arm(path, tomato_arm)
                     if att.phases["recovery"] == "bin" and self._still_holding():
                         if att.target:
-                            skip.append(np.asarray(att.target["tomato_center"], float))
+                            failed.append(np.asarray(att.target["tomato_center"], float))
                         continue
                 res.recovery = att.phases["recovery"] = self._recover(
                     self._way_back(branch_path, path, tomato_arm))

@@ -176,17 +176,21 @@ def controller(policy, q0=HOME, limits: ApproachLimits | None = None) -> Approac
                               limits or ApproachLimits(), SafetyLimits(), period=1 / 30)
 
 
-@pytest.mark.parametrize("radius_mm, ends_by", [(15.0, "radius"), (5.0, "cycle cap")])
-def test_the_phases_run_in_order_and_the_arms_arrive(radius_mm, ends_by):
-    limits = ApproachLimits(close_in_radius=radius_mm / 1000)
+@pytest.mark.parametrize("radius_mm, branch_mm, cycles, ends_by",
+                         [(15.0, 15.0, 30, "radius"), (15.0, 5.0, 30, "radius"), (5.0, 5.0, 8, "cycle cap")])
+def test_the_phases_run_in_order_and_the_arms_arrive(radius_mm, branch_mm, cycles, ends_by):
+    limits = ApproachLimits(close_in_radius=radius_mm / 1000, branch_close_in_radius=branch_mm / 1000,
+                            close_in_cycles=cycles)
     ctl = controller(hint_policy(), limits=limits)
     phases = run_controller(ctl, HOME.copy())
     assert phases == [Phase.POLICY, Phase.CLOSE_IN, Phase.HOLD, Phase.DONE]
     assert ctl.status is None
     err = ctl._tcp_error(ctl.goal)
     assert err < limits.stop_radius  # the close-in moved the command closer than where the policy stopped
+    tomato, branch = ctl.tcp_distances(ctl.goal)  # the tomato arm is the left
     if ends_by == "radius":
-        assert err <= limits.close_in_radius + 1e-9 and 1 <= ctl.close_in_cycles < limits.close_in_cycles
+        assert tomato <= limits.close_in_radius + 1e-9 and branch <= limits.branch_close_in_radius + 1e-9
+        assert 1 <= ctl.close_in_cycles < limits.close_in_cycles
     else:
         assert err > limits.close_in_radius and ctl.close_in_cycles == limits.close_in_cycles
 

@@ -359,3 +359,15 @@ def test_a_later_fruit_that_fails_is_left_and_the_truss_goes_on():
         assert rig.grippers["branch"].state == "OPEN"  # let go only at the end
     finally:
         rig.close()
+
+
+def test_a_later_fruit_is_left_only_after_its_last_try():
+    """One failed try at a fruit leaves it a candidate; a second within 3 cm of the first (the
+    truss swung a little) leaves it; a failure at another fruit counts for that one alone."""
+    from controller.truss_harvest import tried_out
+
+    a, a_swung, b = np.array([0.6, 0.0, 0.4]), np.array([0.6, 0.02, 0.39]), np.array([0.6, 0.1, 0.3])
+    assert tried_out([], 2) == [] and tried_out([a], 2) == []
+    left = tried_out([a, b, a_swung], 2)
+    assert len(left) == 2 and all(np.linalg.norm(p - a) < 0.03 for p in left)
+    assert len(tried_out([a, b], 1)) == 2
