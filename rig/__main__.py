@@ -19,6 +19,7 @@ import numpy as np
 from controller.endeffectors.bus import BusConfig
 from controller.robot_model import DEFAULT_MODEL
 from rig.hil import SimulatedRig
+from rig.scene_clock import AT_HOME_RAD, SceneClock
 from sim.scenebank import load_or_sample
 
 
@@ -57,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
                         "e.g. nothing found to pick) is over; 0: only --scene-timeout ends it")
     p.add_argument("--advance-on-home", action="store_true",
                    help="next scene whenever the arms come back home after leaving it (picked or not)")
+    p.add_argument("--home-dwell", type=float, default=0.0,
+                   help="a scene ends only once the arms have stayed home this long (s; a controller that tries "
+                        "a fruit again from home sets out within it); its time ends when they came home")
     p.add_argument("--empty", action="store_true", help="no plant: an empty cell (for calibration)")
     p.add_argument("--boards", action="store_true",
                    help="a ChArUco board in each gripper (the config schema's board, rig/board.py)")
@@ -87,40 +91,36 @@ def main(argv: list[str] | None = None) -> int:
     k = 0
     if not args.empty:
         rig.load(scenes[0])
-    since = time.monotonic()
+    clock = SceneClock(time.monotonic(), scene_timeout=args.scene_timeout, idle_timeout=args.idle_timeout,
+                       advance_on_home=args.advance_on_home, home_dwell=args.home_dwell)
     print(json.dumps({"ready": True, "left": [rig.emu.left.command_port, rig.emu.left.state_port],
                       "right": [rig.emu.right.command_port, rig.emu.right.state_port],
                       "camera": rig.camera.port, "can": [args.can_interface, args.can_channel],
                       "camera_mount": mount.tolist(), "boards": bool(args.boards)}), flush=True)
     home = DEFAULT_MODEL.home_dual()
-    left_home = False
     try:
         while args.empty and not stop["flag"]:
             time.sleep(0.1)
         while not stop["flag"]:
             time.sleep(0.1)
-            dev = np.abs(rig.emu.shared.q - home).max()
-            at_home = dev < np.radians(1.0)
-            left_home = left_home or dev > np.radians(5.0)
-            done = (rig.picked and at_home) or (args.advance_on_home and left_home and at_home)
-            waited = time.monotonic() - since
-            timed_out = waited > args.scene_timeout or (args.idle_timeout > 0 and not left_home
-                                                        and waited > args.idle_timeout)
+            dev = float(np.abs(rig.emu.shared.q - home).max())
+            now = time.monotonic()
+            done, timed_out = clock.update(dev, bool(rig.picked), now)
             if done or timed_out:
                 # one line per finished scene: what really happened (the bench scores from this)
                 line = {"scene": scenes[k % count].seed, "picked": bool(rig.picked),
-                        "timed_out": bool(timed_out and not done), "s": round(time.monotonic() - since, 2)}
+                        "timed_out": timed_out, "s": round(clock.elapsed(now, done), 2),
+                        "started": round(time.time() - (now - clock.since), 3)}  # unix s
                 if args.truss:
                     line["truss"] = rig.truss_tally()
-                if timed_out and not done and not at_home and args.home_on_timeout:
+                if timed_out and dev >= AT_HOME_RAD and args.home_on_timeout:
                     line["operator_homed"] = True
                     rig.emu.left.teleport(home[:6])
                     rig.emu.right.teleport(home[6:])
                 print(json.dumps(line), flush=True)
-                left_home = False
                 k += 1
                 rig.swap_scene(scenes[k % count])
-                since = time.monotonic()
+                clock.next(time.monotonic())
     finally:
         rig.close()
     return 0

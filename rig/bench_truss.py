@@ -24,6 +24,18 @@ def _percentiles(values: list[float]) -> dict:
     return {"median": float(np.median(values)), "p95": float(np.percentile(values, 95)), "n": len(values)}
 
 
+def render_wait(attempts: list[dict], start: float, end: float) -> float:
+    """What the looks of the attempts that began between `start` and `end` (unix s) waited for
+    the camera's frame (s)."""
+    return sum((a.get("phases") or {}).get("frame_ms", 0.0) / 1e3 for a in attempts
+               if start <= a["started"] <= end)
+
+
+#: s: the arms stay home this long before the rig moves to the next plant (a truss's first fruit
+#: that fails is tried again from home: the arms set out again within a look, 1-3 s here)
+HOME_DWELL_S = 6.0
+
+
 def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | None, tier: str = "greenhouse",
                 order: str = "top-down", stabilize: bool = True, scene_timeout: float = 100.0,
                 progress: bool = True) -> dict:
@@ -34,7 +46,8 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
     t0 = time.monotonic()
     sr = ServiceRig(out_dir, (seeds[0], len(seeds)), policy, segmenter, scene_timeout=scene_timeout,
                     stabilize=stabilize, max_identical_failures=0,
-                    rig_args=("--tier", tier, "--truss", "--idle-timeout", "25"),
+                    rig_args=("--tier", tier, "--truss", "--idle-timeout", "25", "--home-dwell",
+                              str(HOME_DWELL_S)),
                     harvest={"mode": "truss", "truss_order": order})
     scenes = run_scenes(sr, len(seeds), "trusses", progress)
     store = RecordStore(sr.db)
@@ -45,13 +58,9 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
     tallies = [s.get("truss") or {} for s in scenes]
     per_fruit = [s["s"] / t["ripe_picked"] for s, t in zip(scenes, tallies) if t.get("ripe_picked")]
     # the same less what the looks waited for the simulated camera's render (one frame period on
-    # the robot): the service's trusses in the scenes' order, each with its attempts' frame waits
-    waits = {}
-    for a in attempts:
-        waits[a.get("truss_id")] = waits.get(a.get("truss_id"), 0.0) + (a.get("phases") or {}).get("frame_ms", 0) / 1e3
-    no_render = [(s["s"] - waits.get(tr["truss_id"], 0.0)) / t["ripe_picked"]
-                 for s, t, tr in zip(scenes, tallies, trusses) if t.get("ripe_picked")] \
-        if len(trusses) == len(scenes) else []
+    # the robot): the frame waits of the attempts that began within each scene's time
+    no_render = [(s["s"] - render_wait(attempts, s["started"], s["started"] + s["s"])) / t["ripe_picked"]
+                 for s, t in zip(scenes, tallies) if t.get("ripe_picked") and "started" in s]
     fruit_cycle = [sum(a["timings"].values()) for a in attempts if a["outcome"] == "success"]
     report = {
         "seeds": f"{seeds[0]}:{len(seeds)}", "tier": tier, "order": order, "stabilize": stabilize,

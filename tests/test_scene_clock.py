@@ -1,0 +1,46 @@
+"""The rig's scene clock: when the plant in front of the robot is swapped for the next one."""
+
+from __future__ import annotations
+
+import math
+
+from rig.scene_clock import SceneClock
+
+AWAY, HOME = math.radians(20.0), 0.0
+
+
+def test_a_try_again_from_home_within_the_dwell_keeps_the_scene():
+    """The arms come home after a failed try and set out again 2 s later: with a 6 s dwell the
+    scene goes on; once they stay home 6 s it is over, and its time ends when they came home."""
+    c = SceneClock(0.0, scene_timeout=100.0, advance_on_home=True, home_dwell=6.0)
+    assert c.update(AWAY, False, 5.0) == (False, False)
+    assert c.update(HOME, False, 10.0) == (False, False)  # home after the first try
+    assert c.update(HOME, False, 12.0) == (False, False)
+    assert c.update(AWAY, False, 12.5) == (False, False)  # the second try sets out
+    assert c.update(HOME, True, 30.0) == (False, False)
+    assert c.update(HOME, True, 35.9) == (False, False)
+    assert c.update(HOME, True, 36.0) == (True, False)
+    assert c.elapsed(36.0, True) == 30.0
+    c.next(40.0)
+    assert c.update(HOME, False, 41.0) == (False, False)  # a new scene: the arms have not left home yet
+
+
+def test_without_a_dwell_the_scene_ends_as_the_arms_arrive_and_idle_scenes_time_out():
+    c = SceneClock(0.0, scene_timeout=100.0, idle_timeout=25.0, advance_on_home=True)
+    c.update(AWAY, False, 1.0)
+    assert c.update(HOME, False, 9.0) == (True, False) and c.elapsed(9.0, True) == 9.0
+    idle = SceneClock(0.0, scene_timeout=100.0, idle_timeout=25.0)
+    assert idle.update(HOME, False, 24.0) == (False, False)
+    assert idle.update(HOME, False, 26.0) == (False, True)  # never left home: over, timed out
+    stuck = SceneClock(0.0, scene_timeout=100.0)
+    stuck.update(AWAY, False, 1.0)
+    assert stuck.update(AWAY, False, 101.0) == (False, True) and stuck.elapsed(101.0, False) == 101.0
+
+
+def test_a_scenes_render_wait_is_that_of_the_attempts_begun_within_it():
+    from rig.bench_truss import render_wait
+
+    attempts = [{"started": 100.0, "phases": {"frame_ms": 1500.0}}, {"started": 110.0, "phases": {"frame_ms": 1200.0}},
+                {"started": 131.0, "phases": {"frame_ms": 900.0}}, {"started": 112.0, "phases": {}}]
+    assert abs(render_wait(attempts, 100.0, 130.0) - 2.7) < 1e-9  # the third began after the scene
+    assert render_wait(attempts, 200.0, 230.0) == 0.0
