@@ -145,6 +145,7 @@ class TrussHarvester(Harvester):
                 res.recovery = first.phases["recovery"] = self._recover(way)
                 if not self._try_again(exc, res):
                     return self._end(res, "failed", f"{exc.state}: {exc.cause}", t_start)
+                res.recovery = None  # the try's own recovery stays in its phases
                 log.info("%s: the first fruit is tried again (%s: %s)", truss_id, exc.state, exc.cause)
         res.seen = dict(first.phases.get("fruits_seen", {}))
         tomato_arm = first.tomato_arm

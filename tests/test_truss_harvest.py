@@ -254,7 +254,7 @@ def test_a_first_fruit_that_fails_is_tried_again_from_home_with_a_fresh_look():
             assert outcomes[0] == ("failed", "APPROACH", "home"), outcomes
             if tries == 2:
                 assert len(res.fruits) == 2 and res.fruits[1].outcome == "success", outcomes
-                assert res.outcome == "done" and res.picked == 1 and rig.picked
+                assert res.outcome == "done" and res.picked == 1 and rig.picked and res.recovery is None
                 assert [a.scene_id for a in res.fruits] == ["t/1", "t/2"]
             else:
                 assert len(res.fruits) == 1 and res.outcome == "failed" and not rig.picked, outcomes
