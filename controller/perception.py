@@ -27,7 +27,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from controller.camera_model import Intrinsics, backproject
 from controller.classes import CLASS_BRANCH, CLASS_TOMATO, RIPENESS
-from controller.task import branch_grasp_point
+from controller.task import branch_grasp_point, branch_line_distance
 
 
 @dataclass(frozen=True)
@@ -261,25 +261,19 @@ def fit_branch_axis(points: np.ndarray, cam_pos: np.ndarray, cfg: PerceptionConf
             "linearity": float(s[0] / max(s.sum(), 1e-12))}
 
 
-def _off_line(point: np.ndarray, on: np.ndarray, axis: np.ndarray) -> float:
-    """Distance (m) of `point` from the line through `on` along unit `axis`."""
-    v = np.asarray(point, float) - on
-    return float(np.linalg.norm(v - (v @ axis) * axis))
-
-
 def refit_grasp(grasp: np.ndarray, axis: np.ndarray, points: np.ndarray, tomato: dict, cam: np.ndarray,
                 cfg: PerceptionConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """The grasp point (m) and branch axis refitted on the branch `points` around `grasp`, up to
     `cfg.grasp_refit_iters` times; a refit that finds no line there, or one that is not the same
     branch (`grasp_refit_max_angle`, `grasp_refit_gap_tol`), keeps what it has."""
-    gap = _off_line(tomato["center"], grasp, axis)
+    gap = float(branch_line_distance(grasp, axis, tomato["center"]))
     for _ in range(cfg.grasp_refit_iters):
         near = points[np.linalg.norm(points - grasp, axis=1) < cfg.grasp_refit_radius]
         line = fit_branch_axis(near, cam, cfg, rng)
         if line is None or line["linearity"] < 0.6:
             break
         if float(np.arccos(min(1.0, abs(float(line["axis"] @ axis))))) > cfg.grasp_refit_max_angle or \
-                abs(_off_line(tomato["center"], line["point"], line["axis"]) - gap) > cfg.grasp_refit_gap_tol:
+                abs(float(branch_line_distance(line["point"], line["axis"], tomato["center"])) - gap) > cfg.grasp_refit_gap_tol:
             break
         grasp = branch_grasp_point(tomato["center"], tomato["radius"], line["point"], line["axis"])
         axis = line["axis"]
