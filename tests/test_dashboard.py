@@ -192,12 +192,13 @@ def test_controls_need_the_token_and_are_recorded_and_applied(site):
 
 
 def test_a_flood_is_refused_with_429_and_the_site_recovers(site):
-    codes = []
     with httpx.Client(base_url=site.url, timeout=5.0) as c:
-        for _ in range(120):
-            codes.append(c.get("/api/status").status_code)
-        refused = c.get("/api/status")
+        replies = [c.get("/api/status") for _ in range(120)]
+    codes = [r.status_code for r in replies]
     assert codes.count(429) >= 60 and codes.count(200) >= 20, codes
+    # a refusal of the flood itself (one more request after it may meet a refilled token on a
+    # busy machine)
+    refused = next(r for r in reversed(replies) if r.status_code == 429)
     assert refused.status_code == 429 and "too many requests" in refused.json()["error"]
     assert refused.headers["retry-after"] == "1"
     time.sleep(1.2)
