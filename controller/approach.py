@@ -28,6 +28,7 @@ from controller.drivers import ArmState
 from controller.expert import close_in_action
 from controller.loop import PhaseTimer
 from controller.observation import ObservationBuilder
+from controller.obstacles import ObstacleCloud
 from controller.safety import Inputs, SafetyGuard, SafetyLimits, Status
 from controller.smoothing import Smoother
 from controller.task import DEFAULT_TASK, other_arm
@@ -80,10 +81,12 @@ class ApproachController:
     def __init__(self, policy: Callable[[np.ndarray], np.ndarray], builder: ObservationBuilder,
                  tomato_center: np.ndarray, branch_point: np.ndarray, tomato_arm: str, q0: np.ndarray,
                  limits: ApproachLimits, safety: SafetyLimits, period: float, held: str | None = None,
-                 tick: Callable[[], None] | None = None) -> None:
+                 tick: Callable[[], None] | None = None, obstacles: ObstacleCloud | None = None) -> None:
         """`held`: an arm ("left" or "right") that keeps still (it holds the truss between picks);
         its target is wherever its TCP is at `q0`, and only the other arm moves. `tick()`: called
-        while the observation's slow set-up runs (`ObservationBuilder.prepare`), e.g. the watchdog."""
+        while the observation's slow set-up runs (`ObservationBuilder.prepare`), e.g. the watchdog.
+        `obstacles`: the obstacle cloud of the look the targets come from, targets still in it (the
+        ``obstacle`` layout's observation needs it; the targets' surroundings are taken out here)."""
         self.policy, self.builder, self.limits = policy, builder, limits
         self.held = held
         if held is not None:
@@ -95,7 +98,10 @@ class ApproachController:
         self.tomato_center, self.branch_point = np.asarray(tomato_center, float), np.asarray(branch_point, float)
         self.tomato_arm = tomato_arm
         self.targets = {tomato_arm: self.tomato_center, other_arm(tomato_arm): self.branch_point}
-        builder.prepare(self.tomato_center, self.branch_point, tomato_arm, tick)  # slow IK now, not in a cycle
+        if obstacles is not None:
+            obstacles = obstacles.without_targets(self.tomato_center, self.branch_point)
+        builder.prepare(self.tomato_center, self.branch_point, tomato_arm, tick,  # slow IK now, not in a cycle
+                        obstacles=obstacles)
         self.guard = SafetyGuard(safety)
         self.guard.seed(q0)
         self.smoother = Smoother(q0, period=period)

@@ -25,6 +25,7 @@ from controller.endeffectors.client import EndEffectorClient, GripperError
 from controller.kinematics import DualArmKinematics
 from controller.loop import RealtimeLoop
 from controller.observation import ObservationBuilder
+from controller.obstacles import ObstacleCloud, cloud_from_depth
 from controller.perception import NoTarget, Target
 from controller.robot_model import DEFAULT_MODEL
 from controller.safety import SafetyLimits, Status
@@ -136,6 +137,7 @@ class Harvester:
         self.kin = DualArmKinematics()
         self.home = DEFAULT_MODEL.home_dual()  # rad, where every attempt starts and ends
         self.builder = ObservationBuilder(layout, self.kin)
+        self.look_cloud: ObstacleCloud | None = None  # the plant as the last PERCEIVE saw it (obstacle layout)
         self.models = models or {}
         self.on_status = on_status or (lambda s: None)
         self.healthy = healthy or (lambda: None)
@@ -349,8 +351,19 @@ class Harvester:
         if result.details.get("ripeness"):
             att.target["ripeness"] = result.details["ripeness"]
         self._perceived_at = frame.stamp
+        self._remember_look(frame)
         self._leave("PERCEIVE", t0, att)
         return result
+
+    def _remember_look(self, frame) -> None:
+        """Keep the plant as this frame shows it (`controller.obstacles`) for the next approach's
+        observation, when the policy's layout reads one; the arms are where they were for the frame."""
+        if not self.builder.needs_obstacles:
+            return
+        q, _, _ = self._joints()
+        raw = cloud_from_depth(frame.depth_mm.astype(float) / 1000.0, frame.intrinsics, frame.cam_to_robot,
+                               self.builder.obstacle_spec)
+        self.look_cloud = ObstacleCloud.from_look(raw, self.kin, q, self.builder.obstacle_spec)
 
     def _stop_tracker(self, tracker: TargetTracker, att: Attempt) -> None:
         """Wait (showing progress) for the tracker's frame in flight, up to two camera time-outs;
@@ -412,7 +425,8 @@ class Harvester:
         q0, _, _ = self._joints()
         ctl = ApproachController(self.policy, self.builder, target.tomato_center, target.branch_point,
                                  att.tomato_arm, q0, self.cfg.approach, self.cfg.safety,
-                                 period=1.0 / self.cfg.rate_hz, held=held, tick=self.healthy)
+                                 period=1.0 / self.cfg.rate_hz, held=held, tick=self.healthy,
+                                 obstacles=self.look_cloud)
         loop = RealtimeLoop(self.cfg.rate_hz)
         self.current_loop = loop
         path.append(q0.copy())

@@ -14,6 +14,10 @@ Three layouts exist:
   step towards the arm's pre-grasp configuration, then the IK hint along the approach line) and
   the joint gap still to cover to that pre-grasp (rad / π). Building the first observation of a
   new target solves an IK problem (~0.2 s); `ObservationBuilder.prepare` does it ahead of time.
+- ``obstacle``: ``goal`` plus, per arm, the proximity of the plant at 8 points along the arm
+  (`controller.obstacles`: the direction to the nearest point of the look's obstacle cloud times
+  its proximity, and the proximity; 32 values an arm) in the collision part. `prepare` takes the
+  cloud of the look the targets come from.
 
 Each layout names its three parts (tomato, branch, collision) as index lists for the
 task-decoupled network.
@@ -24,16 +28,17 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Callable
 
 import numpy as np
 
 from controller.kinematics import DualArmKinematics, matrix_to_rpy
+from controller.obstacles import ARM_POINTS, DEFAULT_OBSTACLES, FEATURES_PER_POINT, ObstacleCloud, arm_points
 from controller.pregrasp import GoalHint
 from controller.task import DEFAULT_TASK, TaskSpec, other_arm
 
-LAYOUTS = ("relative", "paper", "goal")
+LAYOUTS = ("relative", "paper", "goal", "obstacle")
 
 
 @dataclass(frozen=True)
@@ -78,7 +83,7 @@ def _vec(prefix: str, n: int) -> list[str]:
     return [f"{prefix}[{i}]" for i in range(n)]
 
 
-def _relative_layout(goal: bool = False) -> ObservationLayout:
+def _relative_layout(goal: bool = False, obstacles: bool = False) -> ObservationLayout:
     names: list[str] = []
     parts: dict[str, list[int]] = {"t": [], "b": [], "c": []}
 
@@ -101,10 +106,13 @@ def _relative_layout(goal: bool = False) -> ObservationLayout:
         if goal:
             add(role + "c", _vec(f"{role}.goal_hint", 6))
             add(role + "c", [f"{role}.pregrasp_gap_over_pi"])
+        if obstacles:
+            add("c", [f"{role}.near_{p}[{i}]" for p in ARM_POINTS for i in range(FEATURES_PER_POINT)])
     add("tbc", ["role_left_is_tomato"])
     add("c", _vec("tomato", 3))
     add("c", _vec("branch", 3))
-    return ObservationLayout("goal" if goal else "relative", tuple(names), tuple(parts["t"]), tuple(parts["b"]),
+    name = "obstacle" if obstacles else "goal" if goal else "relative"
+    return ObservationLayout(name, tuple(names), tuple(parts["t"]), tuple(parts["b"]),
                              tuple(parts["c"]))
 
 
@@ -126,6 +134,8 @@ def get_layout(name: str) -> ObservationLayout:
         return _paper_layout()
     if name == "goal":
         return _relative_layout(goal=True)
+    if name == "obstacle":
+        return _relative_layout(goal=True, obstacles=True)
     raise ValueError(f"unknown observation layout {name!r}; expected one of {LAYOUTS}")
 
 
@@ -138,11 +148,23 @@ class ObservationBuilder:
         self.kin = kin or DualArmKinematics()
         self.task = task
         self.goal = GoalHint(self.kin, task.dq_max) if self.layout.goal_hint_indices else None
+        self.obstacles: ObstacleCloud | None = None
+        self.obstacle_spec = DEFAULT_OBSTACLES
+
+    @property
+    def needs_obstacles(self) -> bool:
+        """Whether `prepare` must be given the look's obstacle cloud (the ``obstacle`` layout)."""
+        return self.layout.name == "obstacle"
 
     def prepare(self, tomato: np.ndarray, branch: np.ndarray, tomato_arm: str,
-                tick: Callable[[], None] | None = None) -> None:
+                tick: Callable[[], None] | None = None, obstacles: ObstacleCloud | None = None) -> None:
         """Do now the slow part of the first observation of these targets (the goal layout's IK);
-        `tick()` is called every ~0.1 s of it (a watchdog's keep-alive)."""
+        `tick()` is called every ~0.1 s of it (a watchdog's keep-alive). `obstacles`: the cloud of
+        the look these targets come from; the ``obstacle`` layout refuses to go on without one."""
+        if self.needs_obstacles:
+            if obstacles is None:
+                raise ValueError("the obstacle layout needs the look's obstacle cloud; none was given")
+            self.obstacles = obstacles
         if self.goal is not None:
             self.goal.prepare({tomato_arm: np.asarray(tomato, float), other_arm(tomato_arm): np.asarray(branch, float)},
                               tick)
@@ -184,6 +206,10 @@ class ObservationBuilder:
             if self.goal is not None:
                 step, gap = self.goal.step(arm, q[arm], tcp, approach, target, hint)
                 out += [step, [gap / math.pi]]
+            if self.needs_obstacles:
+                if self.obstacles is None:
+                    raise ValueError("the obstacle layout needs prepare(..., obstacles=cloud) before build")
+                out.append(self.obstacles.features(arm_points(self.kin, arm, frames)))
         out += [[1.0 if tomato_arm == "left" else -1.0], tomato, branch]
         return np.concatenate([np.ravel(v) for v in out]).astype(np.float32)
 
@@ -243,4 +269,5 @@ class ObservationBuilder:
             "rate_hz": self.task.rate_hz,
             "joint_order": self.kin.model.joint_names(),
             "action_order": "role: tomato arm j1-j6, branch arm j1-j6",
+            **({"obstacles": asdict(self.obstacle_spec)} if self.needs_obstacles else {}),
         }

@@ -270,6 +270,7 @@ class TrussHarvester(Harvester):
         if result.details.get("remembered"):
             att.target["remembered"] = True  # hidden now: where an earlier look saw it
         self._perceived_at = frame.stamp
+        self._remember_look(frame)
         return result
 
     def _still_holding(self) -> bool:

@@ -23,19 +23,23 @@ OPSET = 20
 
 
 class DeterministicActor(nn.Module):
-    def __init__(self, net: nn.Module) -> None:
+    """The action the robot runs: tanh(mean), composed with the goal hint for a residual policy."""
+
+    def __init__(self, net: nn.Module, layout: str, residual: float = 0.0) -> None:
         super().__init__()
-        self.net = net
+        self.net, self.layout, self.residual = net, layout, residual
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
+        from sim.networks import compose_residual
+
         mean, _ = self.net(obs)
-        return th.tanh(mean)
+        return compose_residual(obs, th.tanh(mean), self.layout, self.residual)
 
 
 def export_policy(src: Path, dst: Path, card: dict | None = None) -> dict:
     """Export the actor file `src` (.pt) to `dst` (.onnx) and write the card `dst.json`."""
     pol = TorchActorPolicy(src)
-    model = DeterministicActor(pol.net).eval()
+    model = DeterministicActor(pol.net, pol.layout, pol.residual).eval()
     example = th.zeros(2, _obs_size(pol))
     dst.parent.mkdir(parents=True, exist_ok=True)
     batch = th.export.Dim("batch", min=1, max=65536)
@@ -45,6 +49,8 @@ def export_policy(src: Path, dst: Path, card: dict | None = None) -> dict:
     fp = _fingerprint(pol)
     card = dict(card or {})
     card.update({"arch": pol.arch, "preset": pol.preset, "layout": pol.layout, "source": src.name})
+    if pol.residual:
+        card["residual"] = pol.residual  # the graph composes the correction with the observation's goal hint
     set_metadata(m, {FINGERPRINT_KEY: json.dumps(fp), CARD_KEY: json.dumps(card)})
     onnx.checker.check_model(m)
     onnx.save(m, str(dst))
@@ -83,8 +89,7 @@ def parity(src: Path, onnx_path: Path, observations: np.ndarray) -> dict:
     ort_pol = OnnxPolicy(onnx_path)
     obs = np.ascontiguousarray(observations, dtype=np.float32)
     with th.inference_mode():
-        mean, _ = pol.net(th.as_tensor(obs))
-        ref = th.tanh(mean).numpy()
+        ref = np.stack([pol(o) for o in obs]) if pol.residual else th.tanh(pol.net(th.as_tensor(obs))[0]).numpy()
     got = np.concatenate([ort_pol.batch(obs[i: i + 4096]) for i in range(0, len(obs), 4096)])
     single = np.stack([ort_pol(o) for o in obs[:200]])
     diff = float(np.abs(got - ref).max())
@@ -96,7 +101,7 @@ def parity(src: Path, onnx_path: Path, observations: np.ndarray) -> dict:
 def random_observations(layout: str, n: int, seed: int = 0, n_targets: int = 16) -> np.ndarray:
     """Observations of plausible scale: the features of random joints and targets (`n_targets`
     target pairs, each for a run of consecutive observations: a new target costs the `goal`
-    layout an IK solve)."""
+    layout an IK solve; the `obstacle` layout gets a random cloud with each)."""
     from controller.observation import ObservationBuilder
     from controller.robot_model import DEFAULT_MODEL
 
@@ -112,7 +117,12 @@ def random_observations(layout: str, n: int, seed: int = 0, n_targets: int = 16)
     for i in range(n):
         t, br, arm = targets[i * k // n]
         if i == 0 or i * k // n != (i - 1) * k // n:
-            b.prepare(t, br, arm)
+            cloud = None
+            if b.needs_obstacles:  # leaves and stems scattered through the workspace
+                from controller.obstacles import ObstacleCloud
+
+                cloud = ObstacleCloud(rng.uniform([0.3, -0.6, -0.2], [1.0, 0.6, 0.9], (400, 3)))
+            b.prepare(t, br, arm, obstacles=cloud)
         q = rng.uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi), (2, 6)).ravel()
         out[i] = b.build(q, t, br, arm)
     return out

@@ -42,7 +42,7 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
     name = f"policy-{arch}"
     out_dir.mkdir(parents=True, exist_ok=True)
     pt = out_dir / f"{name}.pt"
-    save_actor(actor.net, pt, arch, layout, preset)
+    save_actor(actor.net, pt, arch, layout, preset, residual=actor.residual)
     import csv
     import re
 
@@ -76,10 +76,15 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
         "checkpoint": checkpoint,
         "validation_at_checkpoint": val,
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + ", 2 CPU cores, no GPU",
-        "algorithm": ("SAC (stable-baselines3 2.9.2) + behaviour-cloning regularisation (SAC+BC): "
+        "algorithm": (("Residual policy: the actor learns a correction on the goal hint, executed as clip(goal hint "
+                       f"+ {train_args.get('residual')} x correction, -1, 1). " if train_args.get("residual") else "")
+                      + "SAC (stable-baselines3 2.9.2) + behaviour-cloning regularisation (SAC+BC): "
                       f"{train_args.get('demo_source', 'hint')} demonstrations in the replay buffer, BC "
                       "initialisation, DAgger rounds, critic warm-up, then "
-                      "SAC actor updates with the BC term; sensing/actuation randomisation (sim/env.py "
+                      "SAC actor updates with the BC term"
+                      + (" where the critic rates the teacher's action at least as high as the actor's (Q filter)"
+                         if train_args.get("bc_filter") else "")
+                      + "; sensing/actuation randomisation (sim/env.py "
                       "RobustConfig.training). See docs/training.md."),
     }
     seeds = evaluate_seeds or list(range(HELD_OUT[0], HELD_OUT[0] + HELD_OUT[1]))

@@ -72,6 +72,22 @@ def render(world: HarvestWorld, cfg: CameraConfig, **kw) -> Frame:
                  instances=ids, instance_names=names)
 
 
+def ray_depth(world: HarvestWorld, cfg: CameraConfig, stride: int) -> np.ndarray:
+    """A depth image (m along the optical axis, 0 = no return) of the world's collision shapes,
+    ray-cast at every `stride`-th pixel (the others are 0): what `controller.obstacles` reads."""
+    i = cfg.intrinsics
+    vs, us = np.mgrid[0:i.height:stride, 0:i.width:stride]
+    rays = np.stack([(us.ravel() - i.cx) / i.fx, (vs.ravel() - i.cy) / i.fy, np.ones(us.size)], axis=1)
+    t = cfg.cam_to_robot()
+    starts = rays * cfg.near @ t[:3, :3].T + t[:3, 3]
+    ends = rays * cfg.far @ t[:3, :3].T + t[:3, 3]
+    frac = world.ray_cast(starts, ends)
+    z = cfg.near + frac * (cfg.far - cfg.near)
+    depth = np.zeros((i.height, i.width))
+    depth[vs.ravel(), us.ravel()] = np.where(frac < 1.0, z, 0.0)
+    return depth
+
+
 def depth_to_mm16(depth_m: np.ndarray) -> np.ndarray:
     """Metres → 16-bit millimetres (0 = no return; beyond 65.535 m saturates)."""
     d = np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0)

@@ -29,7 +29,7 @@ def training_env(args: TrainArgs, robust: bool) -> DualArmHarvestEnv:
     lo, hi = training_seed_range(args)
     scenes = load_or_sample(list(range(lo, hi)), tier=args.tier, progress=True) if args.scene_pool else None
     cfg = EnvConfig(layout=args.layout, tier=args.tier, seed_range=(lo, hi),
-                    robust=RobustConfig.training() if robust else RobustConfig())
+                    robust=RobustConfig.training() if robust else RobustConfig(), residual=args.residual)
     return DualArmHarvestEnv(cfg, scenes=scenes)
 
 
@@ -66,7 +66,10 @@ def hint_expert(env: DualArmHarvestEnv, source: str = "hint"):
 
 
 def expert_for(env: DualArmHarvestEnv, source: str):
-    """The demonstrator of the episode `env` has just reset: "hint", "goal" or "plan" (obs → action)."""
+    """The demonstrator of the episode `env` has just reset: "hint", "goal" or "plan" (obs → action).
+    In a residual environment the goal hint is the base itself: its correction is zero."""
+    if env.cfg.residual:
+        return lambda obs: np.zeros(12, np.float32)
     return PlanExpert(env) if source == "plan" else hint_expert(env, source)
 
 
@@ -163,4 +166,4 @@ def behaviour_clone(model: SAC, demos: list, steps: int, seed: int, log_std: flo
         loss.backward()
         opt.step()
         sched.step()
-    return float(loss)
+    return float(loss.detach())

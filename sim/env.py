@@ -56,6 +56,9 @@ class EnvConfig:
     w_line: float = 0.5  # per unit of min(d / 5 cm, 1), per step
     w_violation: float = 1.0  # per arm and step spent violating its constraint in the zone
     success_bonus: float = 10.0
+    #: > 0: a residual policy's environment: the action is a correction on the observation's goal
+    #: hint, executed as clip(goal hint + residual × action, -1, 1) (`sim.networks.compose_residual`)
+    residual: float = 0.0
 
 
 class DualArmHarvestEnv(gym.Env):
@@ -79,6 +82,14 @@ class DualArmHarvestEnv(gym.Env):
         self.lower = np.concatenate([model.arm.lower, model.arm.lower]) + task.limit_margin
         self.upper = np.concatenate([model.arm.upper, model.arm.upper]) - task.limit_margin
         self.scene: Scene | None = None
+        if self.cfg.residual:
+            if self.cfg.residual < 0:
+                raise ValueError(f"residual scale must be positive, got {self.cfg.residual}")
+            self._base_idx = self.obs_builder.layout.expert_indices("goal")
+        self._seen_obs = np.zeros(n, np.float32)
+        self._looks: dict[int, object] = {}  # scene seed → its ObstacleCloud seen from home (obstacle layout)
+        self.cloud = None  # this episode's obstacle cloud (obstacle layout)
+        self.look_s = 0.0  # s, making the scene's cloud from its depth image (the robot's cost of it)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -107,15 +118,21 @@ class DualArmHarvestEnv(gym.Env):
         self._metrics = self.measure(self.q)
         self.trace: list[dict] = [self._metrics]
         seen = self.observed_targets()
+        look = self.look() if self.obs_builder.needs_obstacles else None
         t0 = time.perf_counter()
-        self.obs_builder.prepare(seen["tomato"], seen["branch"], self.tomato_arm)  # a new approach
-        self.setup_s = time.perf_counter() - t0  # s, the observation's set-up (the goal layout's IK)
+        if look is not None:  # what the camera saw at PERCEIVE, less the seen targets
+            self.cloud = look.without_targets(seen["tomato"], seen["branch"])
+        self.obs_builder.prepare(seen["tomato"], seen["branch"], self.tomato_arm, obstacles=self.cloud)  # a new approach
+        # s, the observation's set-up: the goal layout's IK, the obstacle layout's cloud from its depth image
+        self.setup_s = time.perf_counter() - t0 + (self.look_s if look is not None else 0.0)
         return self._observe(), self._info(False, [])
 
     def step(self, action):
         a = np.asarray(action, dtype=float)
         if a.shape != (12,):
             raise ValueError(f"action must have 12 values, got shape {a.shape}")
+        if self.cfg.residual:  # the correction is on the goal hint of the observation the policy saw
+            a = np.clip(self._seen_obs[self._base_idx] + self.cfg.residual * np.nan_to_num(a, nan=0.0), -1.0, 1.0)
         cmd = self.obs_builder.action_to_delta(np.nan_to_num(a, nan=0.0), self.tomato_arm)
         executed = self._alpha * cmd + (1.0 - self._alpha) * self._exec_prev
         self._exec_prev = executed
@@ -166,6 +183,26 @@ class DualArmHarvestEnv(gym.Env):
             self.world.load_scene(scene)
         return scene
 
+    def look(self):
+        """The scene's obstacle cloud as the camera sees it with the arms at home (`sim.camera.ray_depth`
+        read by `controller.obstacles`, the robot's own code), targets still in it; kept per scene."""
+        from controller.obstacles import ObstacleCloud, cloud_from_depth
+        from sim.camera import CameraConfig, ray_depth
+
+        seed = self.scene.seed
+        if seed not in self._looks:
+            if len(self._looks) > 5000:
+                self._looks.clear()
+            cam, spec = CameraConfig(), self.obs_builder.obstacle_spec
+            self.world.set_joints(self.kin.model.home_dual())
+            depth = ray_depth(self.world, cam, spec.stride)
+            t0 = time.perf_counter()  # what the robot's PERCEIVE spends on it (its camera gives the depth)
+            raw = cloud_from_depth(depth, cam.intrinsics, cam.cam_to_robot(), spec)
+            cloud = ObstacleCloud.from_look(raw, self.kin, self.kin.model.home_dual(), spec)
+            self._looks[seed] = (cloud, time.perf_counter() - t0)
+        cloud, self.look_s = self._looks[seed]
+        return cloud
+
     def observed_targets(self) -> dict[str, np.ndarray]:
         """The targets as this episode's perception reports them (m): truth plus the episode's offset."""
         return {k: self.true_targets[k] + self._target_offset[k] for k in ("tomato", "branch")}
@@ -181,7 +218,8 @@ class DualArmHarvestEnv(gym.Env):
             if rc.target_jitter > 0:
                 t = t + self.np_random.normal(0.0, rc.target_jitter, 3)
             seen[k] = t
-        return self.obs_builder.build(q, seen["tomato"], seen["branch"], self.tomato_arm)
+        self._seen_obs = self.obs_builder.build(q, seen["tomato"], seen["branch"], self.tomato_arm)
+        return self._seen_obs
 
     def measure(self, q12: np.ndarray) -> dict:
         """Task metrics at joints q12 against the true targets (m, rad)."""

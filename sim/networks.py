@@ -180,11 +180,23 @@ class StructuredCritic(BaseModel):
         return self.q_networks[0](features, actions)
 
 
-class StructuredSACPolicy(SACPolicy):
-    """SACPolicy whose actor and critic come from `arch` ("decoupled" | "mlp") and a preset."""
+def compose_residual(obs: th.Tensor, correction: th.Tensor, layout: str, scale: float) -> th.Tensor:
+    """A residual policy's action: the observation's goal hint plus `scale` × its correction (both in
+    [-1, 1], role order), clipped to [-1, 1]. `scale` 0: the correction is the action."""
+    if not scale:
+        return correction
+    idx = th.as_tensor(get_layout(layout).expert_indices("goal"))
+    return th.clamp(obs[..., idx] + scale * correction, -1.0, 1.0)
 
-    def __init__(self, *args, arch: str = "decoupled", layout: str = "relative", preset: str = "cpu", **kwargs) -> None:
-        self._arch, self._layout, self._preset = arch, layout, preset
+
+class StructuredSACPolicy(SACPolicy):
+    """SACPolicy whose actor and critic come from `arch` ("decoupled" | "mlp") and a preset.
+    `residual`: the scale of a residual policy's correction on the goal hint (0: a plain policy);
+    kept with the checkpoint, the environment composes the action (`sim.env.EnvConfig.residual`)."""
+
+    def __init__(self, *args, arch: str = "decoupled", layout: str = "relative", preset: str = "cpu",
+                 residual: float = 0.0, **kwargs) -> None:
+        self._arch, self._layout, self._preset, self.residual = arch, layout, preset, float(residual)
         super().__init__(*args, **kwargs)
 
     def make_actor(self, features_extractor=None) -> StructuredActor:
@@ -197,7 +209,7 @@ class StructuredSACPolicy(SACPolicy):
 
     def _get_constructor_parameters(self) -> dict:
         data = super()._get_constructor_parameters()
-        data.update(arch=self._arch, layout=self._layout, preset=self._preset)
+        data.update(arch=self._arch, layout=self._layout, preset=self._preset, residual=self.residual)
         return data
 
 

@@ -18,16 +18,18 @@ import torch as th
 from controller.observation import ObservationBuilder
 from controller.runtime import card_path, verify_card
 from sim import MODELS
-from sim.networks import PRESETS, build_actor_net
+from sim.networks import PRESETS, build_actor_net, compose_residual
 
 th.set_num_threads(1)  # batch-1 inference: one thread is fastest and leaves the other core to the simulator
 SHIPPED = {"decoupled": "policy-decoupled", "mlp": "policy-mlp"}
 
 
-def save_actor(net, path: Path, arch: str, layout: str, preset: str, extra: dict | None = None) -> None:
-    """Write only what inference needs: the mean/log-std network (`actor.net`), its config and fingerprint."""
+def save_actor(net, path: Path, arch: str, layout: str, preset: str, extra: dict | None = None,
+               residual: float = 0.0) -> None:
+    """Write only what inference needs: the mean/log-std network (`actor.net`), its config and fingerprint
+    (`residual`: the scale of a residual policy's correction on the goal hint)."""
     blob = {
-        "arch": arch, "layout": layout, "preset": preset,
+        "arch": arch, "layout": layout, "preset": preset, "residual": float(residual),
         "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
         "fingerprint": ObservationBuilder(layout).fingerprint(),
         "extra": extra or {},
@@ -37,7 +39,8 @@ def save_actor(net, path: Path, arch: str, layout: str, preset: str, extra: dict
 
 class TorchActorPolicy:
     """obs (n,) float32 → deterministic action tanh(mean) (12,), from a saved actor file or a
-    training checkpoint. Neither is unpickled: tensors and plain data only."""
+    training checkpoint; a residual policy's action is its correction composed with the goal hint
+    (`sim.networks.compose_residual`). Neither file is unpickled: tensors and plain data only."""
 
     def __init__(self, path: Path) -> None:
         try:
@@ -49,12 +52,14 @@ class TorchActorPolicy:
         want = ObservationBuilder(blob["layout"]).fingerprint()
         if blob.get("fingerprint") != want:
             raise ValueError(f"{path} was trained against another robot model or observation layout; refusing it")
-        self._build(path, blob["arch"], blob["layout"], blob["preset"], blob["state_dict"])
+        self._build(path, blob["arch"], blob["layout"], blob["preset"], blob["state_dict"], blob.get("residual", 0.0))
 
-    def _build(self, path: Path, arch: str, layout: str, preset: str, state_dict: dict) -> None:
+    def _build(self, path: Path, arch: str, layout: str, preset: str, state_dict: dict, residual=0.0) -> None:
         if arch not in ("decoupled", "mlp") or preset not in PRESETS:
             raise ValueError(f"{path}: unknown network {arch!r}/{preset!r}")
-        self.arch, self.layout, self.preset = arch, layout, preset
+        if not isinstance(residual, (int, float)) or not 0.0 <= residual <= 1.0:
+            raise ValueError(f"{path}: residual scale {residual!r} is not in [0, 1]")
+        self.arch, self.layout, self.preset, self.residual = arch, layout, preset, float(residual)
         try:
             self.net = build_actor_net(arch, layout, PRESETS[preset])
             self.net.load_state_dict(state_dict)
@@ -82,13 +87,14 @@ class TorchActorPolicy:
         self = cls.__new__(cls)
         prefix = "actor.net."
         self._build(path, kw["arch"], kw["layout"], kw["preset"],
-                    {k[len(prefix):]: v for k, v in weights.items() if k.startswith(prefix)})
+                    {k[len(prefix):]: v for k, v in weights.items() if k.startswith(prefix)}, kw.get("residual", 0.0))
         return self
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         with th.inference_mode():
-            mean, _ = self.net(th.as_tensor(np.asarray(obs, np.float32)[None]))
-            return th.tanh(mean)[0].numpy()
+            x = th.as_tensor(np.asarray(obs, np.float32)[None])
+            mean, _ = self.net(x)
+            return compose_residual(x, th.tanh(mean), self.layout, self.residual)[0].numpy()
 
 
 #: the scripted controllers by name: (observation layout, hint it follows, description)

@@ -18,6 +18,16 @@ RECIPES: dict[str, dict] = {
     "shipped": {"net": "cpu", "steps": 30_000, "eval_every": 5_000, "dagger_rounds": 4, "actor_lr": 3e-5,
                 "ent_fixed": 0.005, "bc_replay": True, "layout": "goal", "tier": "greenhouse", "scene_pool": 300,
                 "demo_source": "goal"},
+    #: the shipped recipe on the `obstacle` observation, with the Q-filtered BC term (the critic may
+    #: overrule the teacher) and a heavier SAC term
+    "obstacle": {"net": "cpu", "steps": 60_000, "eval_every": 10_000, "dagger_rounds": 4, "actor_lr": 3e-5,
+                 "ent_fixed": 0.005, "bc_replay": True, "layout": "obstacle", "tier": "greenhouse",
+                 "scene_pool": 300, "demo_source": "goal", "bc_filter": True, "bc_alpha": 0.1},
+    #: residual SAC on the goal hint (`--residual`): the actor learns a correction, initialised at
+    #: none; the BC term pulls the correction to zero where the critic does not prefer it (Q filter)
+    "residual": {"net": "cpu", "steps": 60_000, "eval_every": 5_000, "layout": "obstacle", "tier": "greenhouse",
+                 "scene_pool": 300, "demo_source": "goal", "residual": 0.5, "dagger_rounds": 0, "bc_replay": True,
+                 "bc_filter": True, "bc_alpha": 0.5, "ent_fixed": 0.005, "actor_lr": 1e-4},
 }
 ARCHS = ("decoupled", "mlp")
 
@@ -63,6 +73,13 @@ class TrainArgs:
                                  min=0.0)
     bc_replay: bool = option(False, "SAC+BC: the BC term also on each SAC batch, labelled by the scripted action in "
                           "its observations (the goal hint with --demo-source goal, else the IK hint)")
+    residual: float = option(0.0, "residual policy: the actor learns a correction on the goal hint, executed as "
+                             "clip(goal hint + RESIDUAL × correction) (0: a plain policy; needs --demo-source goal)",
+                             min=0.0, max=1.0)
+    bc_filter: bool = option(False, "Q-filtered BC: the BC term only where the critic rates the teacher's action at "
+                          "least as high as the actor's (the teacher starts the policy but does not cap it)")
+    bc_filter_margin: float = option(1.0, "reward units by which the actor's action must beat the teacher's before "
+                                  "--bc-filter drops the BC term there", min=0.0)
     ent_fixed: float | None = option(None, "fixed entropy coefficient (default: auto-tuned from --ent-init)", min=0.0)
     dagger_rounds: int = option(0, "DAgger rounds after behaviour cloning (0: none)", min=0)
     dagger_episodes: int = option(100, "learner episodes per DAgger round", min=1)

@@ -51,7 +51,8 @@ class TrainMonitor(BaseCallback):
         from sim.scenebank import load_or_sample
 
         scenes = load_or_sample(self.val_seeds, tier=args.tier, progress=True) if args.tier != "simple" else None
-        self.eval_env = DualArmHarvestEnv(EnvConfig(layout=args.layout, tier=args.tier), scenes=scenes)
+        self.eval_env = DualArmHarvestEnv(EnvConfig(layout=args.layout, tier=args.tier, residual=args.residual),
+                                          scenes=scenes)
         self.state_path = run_dir / "state.json"
         self.state = json.loads(self.state_path.read_text()) if self.state_path.exists() else {"best": -1.0, "wall_s": 0.0}
         self.t_start = time.time()
@@ -165,7 +166,11 @@ def _configure(model: WarmupSAC, args: TrainArgs, venv) -> None:
     model.critic_warmup = args.critic_warmup
     model.bc_alpha = args.bc_alpha
     model.actor_lr = args.actor_lr
-    if args.bc_replay:
+    model.bc_filter = args.bc_filter
+    model.bc_filter_margin = args.bc_filter_margin
+    if args.bc_replay and args.residual:
+        model.zero_label = True
+    elif args.bc_replay:
         model.hint_idx = venv.envs[0].obs_builder.layout.expert_indices("goal" if args.demo_source == "goal" else "hint")
 
 
@@ -176,8 +181,10 @@ def train(args: TrainArgs) -> Path:
     t_run = time.time()
     if args.arch not in ("decoupled", "mlp"):
         raise ValueError(f"unknown architecture {args.arch!r}; expected decoupled or mlp")
-    if args.demo_source == "goal" and args.layout != "goal":
-        raise ValueError("--demo-source goal needs --layout goal (only that observation carries the goal hint)")
+    if args.demo_source == "goal" and args.layout not in ("goal", "obstacle"):
+        raise ValueError("--demo-source goal needs --layout goal or obstacle (only they carry the goal hint)")
+    if args.residual and args.demo_source != "goal":
+        raise ValueError("--residual corrects the goal hint: it needs --demo-source goal")
     th.set_num_threads(args.threads)
     run_dir = Path(args.runs) / args.run_name
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -203,7 +210,8 @@ def train(args: TrainArgs) -> Path:
     else:
         model = WarmupSAC(
             StructuredSACPolicy, venv,
-            policy_kwargs=dict(arch=args.arch, layout=args.layout, preset=args.net, net_arch=[]),
+            policy_kwargs=dict(arch=args.arch, layout=args.layout, preset=args.net, net_arch=[],
+                               residual=args.residual),
             learning_rate=args.learning_rate, buffer_size=args.buffer_size, batch_size=args.batch_size,
             learning_starts=0 if args.bc_steps else 2_000, tau=0.005, gamma=0.99, train_freq=1,
             gradient_steps=args.gradient_steps,
@@ -213,7 +221,7 @@ def train(args: TrainArgs) -> Path:
         _configure(model, args, venv)
         (run_dir / "arch.json").write_text(json.dumps(
             {"arch": args.arch, "preset": args.net, "recipe": args.preset, "layout": args.layout, "seed": args.seed,
-             "tier": args.tier},
+             "tier": args.tier, "residual": args.residual},
             indent=2))
         (run_dir / "train_args.json").write_text(json.dumps(asdict(args), indent=2))
         if args.demos:

@@ -440,6 +440,17 @@ class HarvestWorld:
         self.last_seg = seg
         return rgb, depth, mask
 
+    def ray_cast(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """The fraction (0-1) of each ray start→end (N, 3, m) at its first hit of a collision shape;
+        1 where it hits nothing. Visual-only parts are not hit."""
+        starts, ends = np.asarray(starts, float), np.asarray(ends, float)
+        out = np.ones(len(starts))
+        step = pybullet.MAX_RAY_INTERSECTION_BATCH_SIZE - 1
+        for k in range(0, len(starts), step):
+            hits = self._p.rayTestBatch(starts[k:k + step].tolist(), ends[k:k + step].tolist())
+            out[k:k + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
+        return out
+
     def instances(self, seg: np.ndarray | None = None) -> tuple[np.ndarray, dict[int, str]]:
         """Instance ids (h, w) uint8 of the last render (or of `seg`): 0 background, one id per
         fruit and one for the peduncle; and the id → part name table."""

@@ -86,3 +86,9 @@ def test_a_sweep_runs_through_ray_and_is_not_run_twice(tmp_path):
     assert len(rows) == 3 and rows[0].startswith("trial,recipe,arch")
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0 and again.stderr.count("done before") == 2, again.stderr[-2000:]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "sweeps").glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_sweep_file_loads(path):
+    sweep = load_sweep(path)
+    assert sweep.trials and len({t.name for t in sweep.trials}) == len(sweep.trials)
