@@ -361,9 +361,13 @@ class Harvester:
         if not self.builder.needs_obstacles:
             return
         q, _, _ = self._joints()
-        raw = cloud_from_depth(frame.depth_mm.astype(float) / 1000.0, frame.intrinsics, frame.cam_to_robot,
-                               self.builder.obstacle_spec)
-        self.look_cloud = ObstacleCloud.from_look(raw, self.kin, q, self.builder.obstacle_spec)
+        self.look_cloud = None  # a frame that gives no cloud leaves none behind from an earlier look
+        try:
+            raw = cloud_from_depth(np.asarray(frame.depth_mm, float) / 1000.0, frame.intrinsics, frame.cam_to_robot,
+                                   self.builder.obstacle_spec)
+            self.look_cloud = ObstacleCloud.from_look(raw, self.kin, q, self.builder.obstacle_spec)
+        except (ValueError, TypeError, AttributeError) as exc:  # a frame whose depth does not fit its camera
+            raise AttemptFailed("PERCEIVE", f"obstacle cloud: {exc}") from None
 
     def _stop_tracker(self, tracker: TargetTracker, att: Attempt) -> None:
         """Wait (showing progress) for the tracker's frame in flight, up to two camera time-outs;

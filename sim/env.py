@@ -84,7 +84,7 @@ class DualArmHarvestEnv(gym.Env):
         self.scene: Scene | None = None
         if self.cfg.residual:
             if self.cfg.residual < 0:
-                raise ValueError(f"residual scale must be positive, got {self.cfg.residual}")
+                raise ValueError(f"residual scale must not be negative, got {self.cfg.residual}")
             self._base_idx = self.obs_builder.layout.expert_indices("goal")
         self._seen_obs = np.zeros(n, np.float32)
         self._looks: dict[int, object] = {}  # scene seed → its ObstacleCloud seen from home (obstacle layout)

@@ -204,3 +204,20 @@ def test_the_environment_shows_the_policy_the_plant_it_would_hit():
     _, d = env.cloud.nearest(tcp[None])
     assert obs[near[3]] == pytest.approx(max(0.0, 1.0 - d[0] / 0.20), abs=1e-5)
     env.close()
+
+
+def test_a_depth_frame_that_does_not_fit_its_camera_fails_perceive_before_the_arms_move():
+    from controller.drivers import DualArmDriver
+    from controller.expert import hint_policy
+    from controller.harvester import HarvestConfig, Harvester
+    from tests.test_approach import FakeArm, FakeCamera, FakeGrippers, localizer_for, reachable_targets
+
+    tomato, branch, _ = reachable_targets()
+    tomato[1] = max(tomato[1], branch[1] + 0.01)
+    arms = DualArmDriver(FakeArm("left", HOME[:6]), FakeArm("right", HOME[6:]))
+    arms.startup()
+    h = Harvester(arms, FakeGrippers(), FakeCamera(), hint_policy("obstacle", "goal"), localizer_for(tomato, branch),
+                  layout="obstacle", config=HarvestConfig())  # FakeCamera: a 2x2 depth image, no intrinsics
+    att = h.harvest("obstacle-bad-frame")
+    assert att.failure_state == "PERCEIVE" and "obstacle cloud" in att.failure_cause
+    assert all(not a.commands for a in arms.arms.values())
