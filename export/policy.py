@@ -17,6 +17,7 @@ from torch import nn
 
 from controller.runtime import CARD_KEY, FINGERPRINT_KEY, card_path, sha256_file
 from controller.signing import write_signed_card
+from sim.networks import compose_residual
 from sim.policies import TorchActorPolicy
 
 OPSET = 20
@@ -30,8 +31,6 @@ class DeterministicActor(nn.Module):
         self.net, self.layout, self.residual = net, layout, residual
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
-        from sim.networks import compose_residual
-
         mean, _ = self.net(obs)
         return compose_residual(obs, th.tanh(mean), self.layout, self.residual)
 
@@ -89,7 +88,8 @@ def parity(src: Path, onnx_path: Path, observations: np.ndarray) -> dict:
     ort_pol = OnnxPolicy(onnx_path)
     obs = np.ascontiguousarray(observations, dtype=np.float32)
     with th.inference_mode():
-        ref = np.stack([pol(o) for o in obs]) if pol.residual else th.tanh(pol.net(th.as_tensor(obs))[0]).numpy()
+        x = th.as_tensor(obs)
+        ref = compose_residual(x, th.tanh(pol.net(x)[0]), pol.layout, pol.residual).numpy()
     got = np.concatenate([ort_pol.batch(obs[i: i + 4096]) for i in range(0, len(obs), 4096)])
     single = np.stack([ort_pol(o) for o in obs[:200]])
     diff = float(np.abs(got - ref).max())

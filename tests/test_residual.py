@@ -54,7 +54,7 @@ def test_no_correction_steps_the_environment_like_the_goal_hint_controller():
 
 def test_a_saved_and_exported_residual_actor_runs_the_goal_hint_when_it_corrects_nothing(tmp_path):
     from controller.runtime import OnnxPolicy
-    from export.policy import export_policy, random_observations
+    from export.policy import export_policy, parity, random_observations
 
     pt = tmp_path / "policy-mlp.pt"
     save_actor(zero_correction_net(), pt, "mlp", LAYOUT, "cpu", residual=0.5)
@@ -68,3 +68,4 @@ def test_a_saved_and_exported_residual_actor_runs_the_goal_hint_when_it_corrects
     assert card["residual"] == 0.5
     ort = OnnxPolicy(onnx_path)
     assert np.allclose(np.stack([ort(o) for o in obs]), np.stack([pol(o) for o in obs]), atol=1e-5)
+    assert parity(pt, onnx_path, obs)["max_abs_diff"] < 1e-5  # the check `harvest export` writes into the card
