@@ -4,9 +4,10 @@ The same code runs on the robot (the depth frame of PERCEIVE) and in simulation 
 ray-cast from the same camera pose, `sim.camera.ray_depth`):
 
 1. `cloud_from_depth`: the depth pixels on a stride, back-projected into the robot frame (m);
-2. `ObstacleCloud.build`: one point per voxel, without the robot's own links at the pose the image
-   was taken in (`self_filter`: capsules of the link chain, padded) and without the points near the
-   two targets (the tomato arm's tool must reach the fruit, the branch arm's the peduncle);
+2. `ObstacleCloud.from_look`: one point per voxel, without the robot's own links at the pose the
+   image was taken in (`self_filter`: capsules of the link chain, padded); then `without_targets`
+   takes out the points near the two targets (the tomato arm's tool must reach the fruit, the
+   branch arm's the peduncle);
 3. `ObstacleCloud.features`: for a fixed set of points along each arm (`arm_points`), the
    direction to the nearest obstacle point times its *proximity* s = 1 − min(d, reach) / reach, and
    s itself: 4 values a point, all zero where nothing lies within `reach`.
@@ -140,12 +141,6 @@ class ObstacleCloud:
         the robot's own links out. The targets are still in it (`without_targets`)."""
         pts = voxel_down(np.asarray(points, float).reshape(-1, 3), spec.voxel)
         return cls(self_filter(pts, kin, q12, spec.self_margin), spec)
-
-    @classmethod
-    def build(cls, points: np.ndarray, kin: DualArmKinematics, q12: np.ndarray, tomato: np.ndarray,
-              branch: np.ndarray, spec: ObstacleSpec = DEFAULT_OBSTACLES) -> "ObstacleCloud":
-        """`from_look`, then `without_targets`: the cloud a policy's observation reads."""
-        return cls.from_look(points, kin, q12, spec).without_targets(tomato, branch)
 
     def without_targets(self, tomato: np.ndarray, branch: np.ndarray) -> "ObstacleCloud":
         """The cloud less the points within `tomato_clear` of the tomato and `branch_clear` of the branch point."""

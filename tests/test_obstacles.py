@@ -48,7 +48,7 @@ def test_the_robots_own_links_and_the_targets_surroundings_are_not_obstacles():
     tomato, branch = np.array([0.6, 0.1, 0.4]), np.array([0.6, -0.1, 0.5])
     raw = np.vstack([on_arm, leaf, tomato + [0.0, 0.0, 0.03], branch + [0.02, 0.0, 0.0]])
     assert len(self_filter(raw, KIN, HOME, 0.03)) == 3
-    cloud = ObstacleCloud.build(raw, KIN, HOME, tomato, branch)
+    cloud = ObstacleCloud.from_look(raw, KIN, HOME).without_targets(tomato, branch)
     assert np.allclose(cloud.points, [leaf])
     assert len(voxel_down(np.array([[0.0, 0, 0], [0.001, 0, 0], [0.1, 0, 0]]), 0.015)) == 2
 
