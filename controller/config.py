@@ -203,6 +203,8 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
         "stabilize": Key(bool, True, "the branch arm holds the peduncle during the pick (false: it only goes there)"),
         "pick": Key(list, ["ripe"], "ripeness stages to pick (green, turning, ripe); fruits at other stages are "
                     "left and recorded as seen (needs a segmenter that tells ripeness)", _ripeness_list),
+        "ripe_min_probability": Key(float, 0.8, "a fruit counts as ripe only when the segmenter's mean probability of "
+                                    "ripe over its pixels is at least this (below it: turning, left)", rng(0.0, 1.0)),
         "mode": Key(str, "fruit", "fruit: one fruit an attempt, both arms home after it; truss: every fruit of the "
                     "truss in view that `pick` allows, the branch held throughout (controller/truss_harvest.py)",
                     one_of("fruit", "truss")),
@@ -215,6 +217,8 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
                                  "out alone to the bin; the fruit is left after the last)", rng(1, 5)),
         "truss_max_failures": Key(int, 3, "truss mode: failed tries at later fruits (the tomato arm backing out "
                                   "alone each time) before the truss ends", rng(0, 30)),
+        "look_ahead": Key(bool, True, "truss mode: take the next fruit's look on the way to the bin, once the tomato "
+                          "arm no longer hides the truss (controller/lookahead.py)"),
         "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin and home "
                                   "(deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
     },

@@ -23,6 +23,7 @@ from controller.controls import HOME_CAUSE
 from controller.drivers import DriverError, DualArmDriver
 from controller.endeffectors.client import EndEffectorClient, GripperError
 from controller.kinematics import DualArmKinematics
+from controller.lookahead import LookAhead
 from controller.loop import RealtimeLoop
 from controller.observation import ObservationBuilder
 from controller.obstacles import ObstacleCloud, cloud_from_depth
@@ -39,6 +40,9 @@ STATES = ("PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE", "PICK", "RETREAT", "REL
 #: frames asked for in one look before the camera counts as failed (a time-out or a dropped
 #: connection is asked again, on a fresh connection)
 FRAME_TRIES = 3
+#: a look taken ahead (controller.lookahead) is used while its frame is younger than this share of
+#: `safety.max_perception_age_s`: the rest is for the localisation before the approach starts
+LOOK_AHEAD_AGE = 0.6
 
 
 @dataclass
@@ -65,6 +69,9 @@ class HarvestConfig:
     #: ripeness stages picked (controller.classes.RIPENESS; config `harvest.pick`); fruits at
     #: other stages are left and counted in the attempt's phases["fruits_seen"]
     pick: tuple[str, ...] = ("ripe",)
+    #: a fruit counts as ripe only when the segmenter's mean probability of ripe over its pixels is
+    #: at least this (config `harvest.ripe_min_probability`; below it the fruit is turning)
+    ripe_min_probability: float = 0.8
     min_confidence: float = 0.2
     #: a whole truss (controller/truss_harvest.py; config `harvest.truss_*`): the order the fruits
     #: are picked in ("top-down" | "nearest"), the most fruits one truss may give, how many later
@@ -77,6 +84,8 @@ class HarvestConfig:
     truss_first_tries: int = 2
     truss_fruit_tries: int = 2
     return_speed: float = math.radians(90)
+    #: truss mode: take the next fruit's look on the way to the bin (controller/lookahead.py)
+    look_ahead: bool = True
     rate_hz: float = DEFAULT_TASK.rate_hz
     realtime: bool = False
     #: the robot PC's limits (the config schema's defaults); the simulated rig passes its own
@@ -104,6 +113,14 @@ class Attempt:
     phases: dict = field(default_factory=dict)
     models: dict = field(default_factory=dict)
     trace: list = field(default_factory=list)  # measured joints during the approach (rad)
+
+
+def thinned(points: list[np.ndarray], speed: float, period: float) -> list[np.ndarray]:
+    """Every k-th of the joint `points` (rad), the last kept, so that one a `period` (s) walks
+    them at `speed` (rad/s) on the joint that moves most between two of them."""
+    steps = [float(np.abs(b - a).max()) for a, b in zip(points, points[1:])]
+    stride = max(1, int(speed * period / max(max(steps, default=0.0), 1e-6)))
+    return points[::stride] + ([points[-1]] if (len(points) - 1) % stride else [])
 
 
 def backout_path(path: list[np.ndarray], q: np.ndarray) -> list[np.ndarray]:
@@ -154,6 +171,13 @@ class Harvester:
         self.attempt: Attempt | None = None
         self.attempt_started: float | None = None
         self._camera_lock = threading.Lock()  # one frame request at a time (PERCEIVE, the tracker)
+        self._segment_lock = threading.Lock()  # and one segmentation (the segmenter's buffers are its own)
+        self.look_s = 0.0  # s, what the last look took (frame and segmentation)
+        #: m, robot frame: where tries just failed; PERCEIVE chooses a fruit there only when the
+        #: truss offers no other (the truss harvest's first fruit, `TrussHarvester`)
+        self.avoid: list[np.ndarray] = []
+        self.last_camera: tuple | None = None  # (intrinsics, camera→robot) of the last frame
+        self._look_q: np.ndarray | None = None  # rad, the joints as a look taken ahead was asked for
 
     # ------------------------------------------------------------------ helpers
     def _enter(self, state: str, attempt: Attempt) -> float:
@@ -298,11 +322,18 @@ class Harvester:
             done.set()
             helper.join(timeout=1.0)
 
-    def _look(self, att: Attempt, deadline: float):
+    def _look(self, att: Attempt, deadline: float, ahead: LookAhead | None = None):
         """One frame and its class mask and ripeness map (None without a ripeness-telling
         segmenter), within `deadline` (monotonic s); the waits go into the attempt's phases. A
         frame the camera fails to send (a time-out, a dropped connection) is asked for again, at
-        most `FRAME_TRIES` times in all, while the deadline allows."""
+        most `FRAME_TRIES` times in all, while the deadline allows. `ahead`: a look already under
+        way (`controller.lookahead`), taken when it gives a frame young enough for the approach
+        (`LOOK_AHEAD_AGE`), else a look is taken now."""
+        self._look_q = None
+        if ahead is not None:
+            got = self._taken_ahead(att, ahead, deadline)
+            if got is not None:
+                return got
         tf = time.perf_counter()
         for k in range(FRAME_TRIES):
             try:
@@ -314,6 +345,7 @@ class Harvester:
                 log.warning("camera: %s; asking again", exc)
                 att.phases["frame_retries"] = k + 1
         att.phases["frame_ms"] = 1000 * (time.perf_counter() - tf)  # waiting for the camera's frame
+        self.last_camera = (frame.intrinsics, frame.cam_to_robot)
         self.healthy()
         if self.segment is not None:
             ts = time.perf_counter()
@@ -323,8 +355,35 @@ class Harvester:
             mask, ripeness = frame.mask, None
         else:
             raise AttemptFailed("PERCEIVE", "no segmenter configured and the camera sends no mask")
+        self.look_s = time.perf_counter() - tf
         self.healthy()
         return frame, mask, ripeness
+
+    def _taken_ahead(self, att: Attempt, ahead: LookAhead, deadline: float):
+        """The look `ahead` took, as `_look` returns it, or None (failed, still out at the
+        deadline, or older than `LOOK_AHEAD_AGE` of the approach's frame-age limit by now);
+        what it took and what this waited for it go into the attempt's phases."""
+        tw = time.perf_counter()
+        look = ahead.wait(deadline - time.monotonic(), tick=self.healthy)
+        waited = 1000 * (time.perf_counter() - tw)
+        if look is None:
+            att.phases["look_ahead"] = ahead.error or "still out"
+            return None
+        age = time.monotonic() - look.frame.stamp
+        if not age <= LOOK_AHEAD_AGE * self.cfg.safety.max_perception_age:
+            att.phases["look_ahead"] = f"{age:.2f} s old"
+            return None
+        att.phases.update(look_ahead="taken", frame_ms=waited, look_ahead_frame_ms=1000 * look.frame_s,
+                          segment_ms=1000 * look.segment_s, look_ahead_lead_ms=1000 * (tw - ahead.asked))
+        self._look_q = look.q
+        self.look_s = look.frame_s + look.segment_s
+        self.last_camera = (look.frame.intrinsics, look.frame.cam_to_robot)
+        return look.frame, look.mask, look.ripeness
+
+    def _start_look(self, q: np.ndarray) -> LookAhead:
+        """A look under way in the background from now (the joints `q`, rad, as it is asked for)."""
+        segment = self._segment if self.segment is not None else (lambda fr: (fr.mask, None))
+        return LookAhead(self._frame, segment, q)
 
     def _perceive(self, att: Attempt) -> Target:
         t0 = self._enter("PERCEIVE", att)
@@ -357,10 +416,11 @@ class Harvester:
 
     def _remember_look(self, frame) -> None:
         """Keep the plant as this frame shows it (`controller.obstacles`) for the next approach's
-        observation, when the policy's layout reads one; the arms are where they were for the frame."""
+        observation, when the policy's layout reads one; the arms are where they were for the frame
+        (where they were as a look-ahead asked for it, or are now)."""
         if not self.builder.needs_obstacles:
             return
-        q, _, _ = self._joints()
+        q = self._look_q if self._look_q is not None else self._joints()[0]
         self.look_cloud = None  # a frame that gives no cloud leaves none behind from an earlier look
         try:
             raw = cloud_from_depth(np.asarray(frame.depth_mm, float) / 1000.0, frame.intrinsics, frame.cam_to_robot,
@@ -383,16 +443,17 @@ class Harvester:
     def _segment(self, frame) -> tuple[np.ndarray, np.ndarray | None]:
         """(class mask, per-pixel ripeness ids or None) of a frame: a segmenter that finds fruit
         instances and their ripeness (`segment`) gives both, a plain one only the mask."""
-        if hasattr(self.segment, "segment"):
-            seg = self.segment.segment(frame.rgb, frame.depth_mm)
-            return seg.mask, seg.ripeness_map()
-        return self.segment(frame.rgb, frame.depth_mm), None
+        with self._segment_lock:  # one at a time: a look taken ahead may still be at it
+            if hasattr(self.segment, "segment"):
+                seg = self.segment.segment(frame.rgb, frame.depth_mm)
+                return seg.mask, seg.ripeness_map(self.cfg.ripe_min_probability)
+            return self.segment(frame.rgb, frame.depth_mm), None
 
     def _locate(self, localizer, frame, mask: np.ndarray, ripeness: np.ndarray | None):
-        """The localizer's result; only fruits at a stage in `cfg.pick`, when the frame says ripeness."""
-        if ripeness is None:
-            return localizer.locate(frame.depth_mm, mask)
-        return localizer.locate(frame.depth_mm, mask, ripeness, tuple(self.cfg.pick))
+        """The localizer's result; only fruits at a stage in `cfg.pick`, when the frame says ripeness;
+        a fruit near a point of `self.avoid` only when there is no other."""
+        args = () if ripeness is None else (ripeness, tuple(self.cfg.pick))
+        return localizer.locate(frame.depth_mm, mask, *args, **({"avoid": self.avoid} if self.avoid else {}))
 
     def _frame(self):
         with self._camera_lock:
@@ -507,10 +568,13 @@ class Harvester:
         if ctl.phase is not Phase.DONE:
             raise AttemptFailed("APPROACH", "timeout")
 
-    def _follow(self, points: list[np.ndarray], state_name: str, speed: float | None = None) -> None:
+    def _follow(self, points: list[np.ndarray], state_name: str, speed: float | None = None,
+                watch: Callable[[np.ndarray, int], None] | None = None) -> None:
         """Stream recorded joint points back through the smoother at the loop rate; `speed`
         (rad/s, at most the arms' rating): the smoother's joint speed, and every k-th point so that
-        the path is walked that fast (default: the smoother's own limit, one point a cycle)."""
+        the path is walked that fast (default: the smoother's own limit, one point a cycle).
+        `watch(q, left)`: called each cycle with the measured joints (rad) and the points still to
+        send (one a cycle)."""
         if not points:
             return
         q0, _, _ = self._joints()
@@ -520,12 +584,10 @@ class Harvester:
         else:
             speed = min(speed, DEFAULT_MODEL.arm.max_joint_speed)
             sm = Smoother(q0, period=period, v_max=speed)
-            steps = [float(np.abs(b - a).max()) for a, b in zip(points, points[1:])]
-            stride = max(1, int(speed * period / max(max(steps, default=0.0), 1e-6)))
-            points = points[::stride] + ([points[-1]] if (len(points) - 1) % stride else [])
+            points = thinned(points, speed, period)
         loop = RealtimeLoop(self.cfg.rate_hz)
         it = iter(points)
-        last = {"q": points[-1], "tail": 0}
+        last = {"q": points[-1], "tail": 0, "sent": 0}
 
         def cycle(timer) -> bool:
             q, age, states = self._joints()
@@ -541,11 +603,14 @@ class Harvester:
                 q_s = sm.step(last["q"])
             else:
                 q_s = sm.step(nxt)
+                last["sent"] += 1
             try:
                 self.arms.command(q_s)
             except DriverError as exc:
                 raise AttemptFailed(state_name, f"driver: {exc}") from None
             self.healthy()
+            if watch is not None:
+                watch(q, len(points) - last["sent"])
             return not (nxt is None and sm.stopped and np.abs(q - last["q"]).max() < math.radians(0.5)) and last["tail"] < 60
 
         loop.run(cycle, max_cycles=int(self.cfg.timeouts[state_name] * self.cfg.rate_hz))

@@ -598,10 +598,13 @@ class Localizer:
         return float(np.mean(valid > front + 0.03)) >= 0.6
 
     def locate(self, depth: np.ndarray, mask: np.ndarray, ripeness: np.ndarray | None = None,
-               pick: Sequence[str] | None = None) -> Target | NoTarget:
+               pick: Sequence[str] | None = None, avoid: Sequence[np.ndarray] = (),
+               avoid_radius: float = 0.03) -> Target | NoTarget:
         """The target in one frame. With a `ripeness` map ((h, w) RIPENESS ids per fruit pixel, −1
         none) and the stages to `pick`, only a fruit at one of those stages is chosen; the others
-        are counted in the result's details["seen"] (and in the NoTarget's reason when none may be picked)."""
+        are counted in the result's details["seen"] (and in the NoTarget's reason when none may be picked).
+        A fruit whose centre lies within `avoid_radius` (m) of a point in `avoid` (robot frame, m:
+        where a try just failed) is chosen only when the truss offers no other."""
         found = self._fruits(depth, mask, ripeness, pick)
         if isinstance(found, NoTarget):
             return found
@@ -616,7 +619,10 @@ class Localizer:
         pts_b = _to_robot(backproject(d, self.intr, br_px), self.cam_to_robot)
         front = self._front_truss(fits, pts_b)
         peduncle, truss = front
-        tomato = self._choose(fits, pickable, pts_b, cam, front) if pickable else None
+        others = [f for f in pickable if all(float(np.linalg.norm(f["center"] - np.asarray(x, float))) > avoid_radius
+                                             for x in avoid)]
+        tomato = (self._choose(fits, others, pts_b, cam, front) if others else None) or \
+            (self._choose(fits, pickable, pts_b, cam, front) if pickable else None)
         if truss:  # the fruits of the truss in front
             seen = _count(truss)
         if tomato is None:

@@ -8,6 +8,8 @@ Figures, over every photo scored:
   fruit_precision    predicted fruits of that size matched to a labelled fruit
   ripeness_accuracy  matched fruits whose predicted stage is the labelled one (fruits whose
                      class names no stage are left out)
+  ripe_gate          per probability of ripe required (`harvest.ripe_min_probability`), the
+                     matched unripe fruits still called ripe and the share of ripe ones kept
   ms_per_image       segmenter time per photo (preprocessing, network, instances), median
 Labels are drawn at the photo's own size; a labelled fruit's pixels are those it shows (a larger
 fruit drawn behind a smaller one loses the overlap, controller.photos.LabelledPhoto.labels).
@@ -23,7 +25,7 @@ import numpy as np
 
 from controller.classes import CLASS_BRANCH, CLASS_TOMATO, RIPENESS
 from controller.photos import LabelledPhoto
-from controller.segmentation import OnnxSegmenter, Segmentation
+from controller.segmentation import FruitDetection, OnnxSegmenter, Segmentation
 
 MATCH_IOU = 0.5
 MIN_FRUIT_PX = 32  # a fruit counts when it shows more than this squared (px)
@@ -56,6 +58,22 @@ def match_fruits(truth: np.ndarray, pred: np.ndarray, min_px: int = MIN_FRUIT_PX
     return {"truth": counted_t, "pred": counted_p, "matches": matches}
 
 
+#: the probabilities of ripe `ripe_gate` tries (controller.segmentation.FruitDetection.stage)
+RIPE_GATES = (0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+def ripe_gate(pairs: list[tuple[str, FruitDetection]], gates: tuple[float, ...] = RIPE_GATES) -> dict:
+    """What requiring a mean probability of ripe does to matched fruits (`pairs`: labelled stage,
+    detection): per gate, the unripe ones (labelled green or turning) still called ripe, and the
+    share of the labelled ripe ones still called ripe."""
+    unripe = [f for lab, f in pairs if lab != "ripe"]
+    ripe = [f for lab, f in pairs if lab == "ripe"]
+    return {"unripe": len(unripe), "ripe": len(ripe),
+            **{f"{g:.2f}": {"unripe_called_ripe": sum(f.stage(g) == "ripe" for f in unripe),
+                            "ripe_kept": sum(f.stage(g) == "ripe" for f in ripe) / len(ripe) if ripe else float("nan")}
+               for g in gates}}
+
+
 def class_mask_png(seg: Segmentation) -> np.ndarray:
     """The 8-bit mask written for a photo: 0 background, 1 tomato, 2 peduncle."""
     out = np.zeros(seg.mask.shape, np.uint8)
@@ -72,7 +90,7 @@ def score_photos(segmenter: OnnxSegmenter, photos: list[LabelledPhoto], masks_ou
     inter = union = 0
     n_truth = n_pred = n_match = n_match_p = 0
     r_conf = np.zeros((len(RIPENESS), len(RIPENESS)), np.int64)
-    times, shown, problems = [], [], []
+    times, shown, problems, pairs = [], [], [], []
     if masks_out is not None:
         masks_out.mkdir(parents=True, exist_ok=True)
     for i, photo in enumerate(photos):
@@ -101,6 +119,7 @@ def score_photos(segmenter: OnnxSegmenter, photos: list[LabelledPhoto], masks_ou
             got = seg.fruit(m["matches"][a][0])
             if labelled is not None and got is not None:
                 r_conf[RIPENESS.index(labelled), RIPENESS.index(got.ripeness)] += 1
+                pairs.append((labelled, got))
         if masks_out is not None:
             cv2.imwrite(str(masks_out / f"{photo.image.name}.png"), class_mask_png(seg))
         if len(shown) < 6:
@@ -116,6 +135,7 @@ def score_photos(segmenter: OnnxSegmenter, photos: list[LabelledPhoto], masks_ou
         "ms_per_image": float(np.median(times)) if times else float("nan"),
         "fruits_labelled": n_truth, "fruits_predicted": n_pred, "fruits_matched": n_match,
         "ripeness_confusion": {"rows_labelled_cols_predicted": list(RIPENESS), "counts": r_conf.tolist()},
+        "ripe_gate": ripe_gate(pairs),
         "min_fruit_px": min_fruit_px, "match_iou": MATCH_IOU, "problems": problems,
     }
     return figures, shown

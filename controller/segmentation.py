@@ -125,6 +125,14 @@ class FruitDetection:
     bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive)
     centroid: tuple[float, float]  # u, v
 
+    def stage(self, min_ripe: float = 0.0) -> str:
+        """Its ripeness, "ripe" only when the mean probability of ripe is at least `min_ripe`
+        (a ripe call less sure than that is "turning": a harvester that must not pick unripe
+        fruit leaves it)."""
+        if self.ripeness == "ripe" and self.ripeness_probs[RIPENESS.index("ripe")] < min_ripe:
+            return "turning"
+        return self.ripeness
+
 
 @dataclass
 class Segmentation:
@@ -134,11 +142,12 @@ class Segmentation:
     instances: np.ndarray  # (h, w) int32: 0 no fruit, k = the fruit with id k
     fruits: list[FruitDetection] = field(default_factory=list)
 
-    def ripeness_map(self) -> np.ndarray:
-        """(h, w) int8: the ripeness id (RIPENESS) of each fruit's pixels, −1 elsewhere."""
+    def ripeness_map(self, min_ripe: float = 0.0) -> np.ndarray:
+        """(h, w) int8: the ripeness id (RIPENESS) of each fruit's pixels, −1 elsewhere; a fruit is
+        ripe only with a mean probability of ripe of at least `min_ripe` (`FruitDetection.stage`)."""
         lut = np.full(int(self.instances.max()) + 1, -1, np.int8)
         for f in self.fruits:
-            lut[f.id] = RIPENESS.index(f.ripeness)
+            lut[f.id] = RIPENESS.index(f.stage(min_ripe))
         return lut[self.instances]
 
     def fruit(self, fid: int) -> FruitDetection | None:

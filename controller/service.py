@@ -312,11 +312,13 @@ def main(argv: list[str] | None = None) -> int:
         hc = HarvestConfig(rate_hz=cfg["rates"]["loop_hz"], realtime=cfg["rates"]["realtime"],
                            safety=SafetyLimits.from_config(cfg["safety"]), stabilize=cfg["harvest"]["stabilize"],
                            pick=tuple(cfg["harvest"]["pick"]), truss_order=cfg["harvest"]["truss_order"],
+                           ripe_min_probability=cfg["harvest"]["ripe_min_probability"],
                            truss_max_fruits=cfg["harvest"]["truss_max_fruits"],
                            truss_max_failures=cfg["harvest"]["truss_max_failures"],
                            truss_first_tries=cfg["harvest"]["truss_first_tries"],
                            truss_fruit_tries=cfg["harvest"]["truss_fruit_tries"],
                            return_speed=math.radians(cfg["harvest"]["return_speed_deg_s"]),
+                           look_ahead=cfg["harvest"]["look_ahead"],
                            tracking=TrackingLimits.from_config(cfg["tracking"]))
         wd = Watchdog()
         localizer = noisy_localizer(Localizer, cfg["bench"]["localisation_noise_mm"] / 1000, cfg["bench"]["noise_seed"])

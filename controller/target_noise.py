@@ -25,8 +25,8 @@ def noisy_localizer(factory: Callable, sigma_m: float, seed: int = 0) -> Callabl
         def __init__(self, intrinsics, cam_to_robot) -> None:
             self.inner = factory(intrinsics, cam_to_robot)
 
-        def locate(self, depth_mm, mask, *ripeness_and_pick):
-            res = self.inner.locate(depth_mm, mask, *ripeness_and_pick)
+        def locate(self, depth_mm, mask, *ripeness_and_pick, **kw):
+            res = self.inner.locate(depth_mm, mask, *ripeness_and_pick, **kw)
             if not hasattr(res, "tomato_center"):  # NoTarget: nothing to offset
                 return res
             return dataclasses.replace(res, tomato_center=res.tomato_center + rng.normal(0.0, sigma_m, 3),

@@ -37,9 +37,12 @@ import numpy as np
 from controller.controls import HOME_CAUSE
 from controller.drivers import DriverError
 from controller.endeffectors.client import GripperError
-from controller.harvester import Attempt, AttemptFailed, Harvester, backout_path
+from controller.harvester import Attempt, AttemptFailed, Harvester, backout_path, thinned
+from controller.lookahead import LookAhead
 from controller.perception import NoTarget
+from controller.robot_model import DEFAULT_MODEL
 from controller.task import other_arm
+from controller.view import arm_hides
 
 log = logging.getLogger("controller.harvester")
 
@@ -50,6 +53,11 @@ _GO_ON_AFTER = ("APPROACH", "PICK", "RETREAT")
 #: where a failed first fruit is tried again from home (a fresh look may see what the first
 #: missed: a truss swung by the branch gripper, a grasp point refitted)
 _TRY_FIRST_AGAIN = ("APPROACH", "STABILIZE", "PICK", "RETREAT")
+#: where a first fruit's failure sends the next try to another fruit of the truss, if it has one
+#: (the same look would lead the arm into the same leaf; a branch gripper that closed on nothing
+#: is the peduncle's, and a fresh look at the same fruit may find it), the failed fruit tried
+#: again later, with the branch held, until `truss_fruit_tries` tries failed there
+_AVOID_AFTER = ("APPROACH", "PICK", "RETREAT")
 NEAR_PLANT_M = 0.12  # m: how far from the truss the ways back keep the approach's own pace
 SKIP_RADIUS = 0.03  # m: a fruit seen this near where an attempt failed is that fruit
 
@@ -107,6 +115,15 @@ def tried_out(failed: list[np.ndarray], tries: int) -> list[np.ndarray]:
     return [p for p in pts if int((np.linalg.norm(pts - p, axis=1) <= SKIP_RADIUS).sum()) >= tries]
 
 
+def truss_region(target) -> np.ndarray:
+    """Points of the truss a look must see (m, robot frame): the branch grasp point, the truss's
+    fruits as seen (the target's among them) and every 8th of its peduncle points."""
+    pts = [np.asarray(target.branch_point, float), np.asarray(target.tomato_center, float)]
+    pts += [np.asarray(f["center"], float) for f in target.details.get("truss_fruits", [])]
+    ped = np.asarray(target.details.get("peduncle_points", np.zeros((0, 3))), float).reshape(-1, 3)
+    return np.vstack([np.stack(pts), ped[::8]])
+
+
 def _half(q12: np.ndarray, arm: str) -> np.ndarray:
     k = 0 if arm == "left" else 1
     return np.asarray(q12, float)[6 * k: 6 * k + 6]
@@ -118,6 +135,7 @@ class TrussHarvester(Harvester):
     #: the operator's "pause after this fruit" (controller/controls.py; the service sets it): the
     #: truss ends after the fruit in hand, the branch let go and both arms home
     pause_requested: Callable[[], bool] = staticmethod(lambda: False)
+    _drop_s = 0.3  # s, what the last drop into the bin took (the gripper opening); before the first
 
     def harvest_truss(self, truss_id: str) -> TrussHarvest:
         """Pick every fruit of the truss in view whose ripeness `cfg.pick` allows, at most
@@ -125,19 +143,27 @@ class TrussHarvester(Harvester):
         order = self.cfg.truss_order
         res = TrussHarvest(truss_id=truss_id, order=order)
         t_start = time.monotonic()
+        self._ahead: LookAhead | None = None  # the next fruit's look, taken on the way to the bin
+        self._region: np.ndarray | None = None  # m, the truss the tomato arm must not hide for it
+        failed: list[np.ndarray] = []  # m: where fruits were tried and failed (the first's tries too)
         while True:  # the first fruit: tried again from home, with a fresh look, when a try fails
+            self.avoid = list(failed)  # the next try takes another fruit of the truss, if it has one
             first = Attempt(scene_id=f"{truss_id}/{len(res.fruits) + 1}", models=self.models,
                             phases={"truss_id": truss_id})
             res.fruits.append(first)
             branch_path: list[np.ndarray] = []  # both arms, home → the hold (the first approach)
             try:
                 target = self._reach(first, branch_path)
+                self._region = truss_region(target)
                 self._pick_and_bin(first, branch_path)
                 first.outcome = "success"
                 break
             except AttemptFailed as exc:
+                self._ahead = None
                 res.seen = dict(first.phases.get("fruits_seen", {}))
                 self._failed(first, exc)
+                if exc.state in _AVOID_AFTER and first.target:
+                    failed.append(np.asarray(first.target["tomato_center"], float))
                 way = branch_path
                 if exc.state not in ("PREPARE", "PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE"):
                     # the arms have parted (the tomato arm on its way to the bin): each its own way
@@ -154,8 +180,8 @@ class TrussHarvester(Harvester):
         hold_point = np.asarray(target.branch_point, float)
         # the truss's fruits as the looks saw them, less those picked (`Localizer.locate_on`)
         memory = _less(target.details.get("truss_fruits", []), target.tomato_center)
+        self.avoid = []
         end = ("done", "no fruit left to pick")
-        failed: list[np.ndarray] = []  # m: where later fruits were tried and failed
         left = 0  # later fruits that failed
         while res.picked < self.cfg.truss_max_fruits:
             if self.stop_requested:
@@ -171,7 +197,8 @@ class TrussHarvester(Harvester):
                 q, _, _ = self._joints()
                 tool = self.kin.tcp(tomato_arm, _half(q, tomato_arm))[:3, 3]
                 skip = tried_out(failed, self.cfg.truss_fruit_tries)
-                nxt = self._perceive_next(att, peduncle, hold_point, order, tool, skip, memory)
+                ahead, self._ahead = self._ahead, None
+                nxt = self._perceive_next(att, peduncle, hold_point, order, tool, skip, memory, ahead)
                 if nxt is None:
                     res.seen_last = dict(att.phases.get("fruits_seen", {}))
                     break  # nothing left to pick: this look is not an attempt
@@ -184,6 +211,7 @@ class TrussHarvester(Harvester):
                 self._pick_and_bin(att, path)
                 att.outcome = "success"
             except AttemptFailed as exc:
+                self._ahead = None  # a look taken before the failure shows the truss as it was
                 if att not in res.fruits:
                     res.fruits.append(att)
                 self._failed(att, exc)
@@ -236,6 +264,7 @@ class TrussHarvester(Harvester):
         log.warning("%s failed in %s: %s", att.scene_id, exc.state, exc.cause)
 
     def _end(self, res: TrussHarvest, outcome: str, cause: str, t_start: float) -> TrussHarvest:
+        self.avoid, self._ahead = [], None
         res.outcome, res.end_cause = outcome, cause
         res.seconds = round(time.monotonic() - t_start, 3)
         self.state = "IDLE"
@@ -244,13 +273,15 @@ class TrussHarvester(Harvester):
         return res
 
     def _perceive_next(self, att: Attempt, peduncle: np.ndarray, hold_point: np.ndarray, order: str,
-                       tool: np.ndarray, skip: list[np.ndarray] = (), memory: list[dict] = ()):
+                       tool: np.ndarray, skip: list[np.ndarray] = (), memory: list[dict] = (),
+                       ahead: LookAhead | None = None):
         """The next fruit on the held truss, or None when none is left to pick; fruits within
         `SKIP_RADIUS` of a point in `skip` (m, where earlier attempts failed) are left; `memory`:
-        the truss's fruits as earlier looks saw them (one hidden now is still a candidate)."""
+        the truss's fruits as earlier looks saw them (one hidden now is still a candidate);
+        `ahead`: the look taken on the way to the bin, if one was."""
         t0 = self._enter("PERCEIVE", att)
         deadline = time.monotonic() + self.cfg.timeouts["PERCEIVE"]
-        frame, mask, ripeness = self._look(att, deadline)
+        frame, mask, ripeness = self._look(att, deadline, ahead)
         localizer = self.localizer_factory(frame.intrinsics, frame.cam_to_robot)
         pick = tuple(self.cfg.pick) if ripeness is not None else None
         result = self._bounded(lambda: localizer.locate_on(frame.depth_mm, mask, peduncle, hold_point, ripeness,
@@ -329,14 +360,19 @@ class TrussHarvester(Harvester):
         self._check_fruit_in_hand("RETREAT")
         self._leave("RETREAT", t0, att)
         t0 = self._enter("BIN", att)
-        self._walk_back(back[self.cfg.retreat_steps:] or back[-1:], "BIN", arm)
+        self._walk_back(back[self.cfg.retreat_steps:] or back[-1:], "BIN", arm, watch=self._look_watch(arm))
+        td = time.monotonic()
         self._gripper(lambda: self.grippers.open("tomato"))  # the fruit drops into the bin
+        self._drop_s = time.monotonic() - td
         self._leave("BIN", t0, att)
 
-    def _walk_back(self, points: list[np.ndarray], state_name: str, arm: str) -> None:
+    def _walk_back(self, points: list[np.ndarray], state_name: str, arm: str,
+                   watch: Callable[[np.ndarray, int], None] | None = None) -> None:
         """Walk recorded joint `points` back: at the approach's own pace while `arm`'s TCP is within
         `NEAR_PLANT_M` of where it starts (among the leaves around the truss, where a faster walk
-        cuts the recorded path's corners and brushes them), then at `cfg.return_speed`."""
+        cuts the recorded path's corners and brushes them), then at `cfg.return_speed`; `watch`
+        as `Harvester._follow` has it, over the whole way (`left` counts the points still to send
+        on both parts)."""
         if not points:
             return
         start = self.kin.tcp(arm, _half(points[0], arm))[:3, 3]
@@ -344,8 +380,28 @@ class TrussHarvester(Harvester):
         while near < len(points) and \
                 float(np.linalg.norm(self.kin.tcp(arm, _half(points[near], arm))[:3, 3] - start)) < NEAR_PLANT_M:
             near += 1
-        self._follow(points[:near], state_name)
-        self._follow(points[max(near - 1, 0):], state_name, speed=self.cfg.return_speed)
+        fast = points[max(near - 1, 0):]
+        speed = min(self.cfg.return_speed, DEFAULT_MODEL.arm.max_joint_speed)
+        n_fast = len(thinned(fast, speed, 1.0 / self.cfg.rate_hz))
+        self._follow(points[:near], state_name, watch=watch and (lambda q, left: watch(q, left + n_fast)))
+        self._follow(fast, state_name, speed=speed, watch=watch)
+
+    def _look_watch(self, arm: str) -> Callable[[np.ndarray, int], None] | None:
+        """The watch of the way to the bin that starts the next fruit's look (`self._ahead`) once
+        `arm` no longer hides the truss from the camera and the rest of the way, with the drop,
+        takes no longer than the last look did; None when looks are not taken ahead."""
+        if not (self.cfg.look_ahead and self._region is not None and len(self._region)
+                and self.last_camera is not None):
+            return None
+        intr, cam_to_robot = self.last_camera
+        period = 1.0 / self.cfg.rate_hz
+
+        def watch(q: np.ndarray, left: int) -> None:
+            if self._ahead is not None or left * period + self._drop_s > self.look_s:
+                return
+            if not arm_hides(self.kin, q, arm, self._region, intr, cam_to_robot):
+                self._ahead = self._start_look(q)
+        return watch
 
     def _release_and_home(self, res: TrussHarvest, branch_path: list[np.ndarray]) -> None:
         """The truss is done: RELEASE the peduncle, and the branch arm goes HOME."""

@@ -70,6 +70,11 @@ class BenchOptions:
                         choices=("top-down", "nearest"))
     track: bool = option(False, "hil: the service re-perceives the targets during the approach (config "
                          "tracking.enabled)")
+    return_speed_deg_s: float | None = option(None, "truss: joint speed of the ways back to the bin and home "
+                                              "(config harvest.return_speed_deg_s; default the config's)",
+                                              min=10.0, max=180.0)
+    look_ahead: bool = option(True, "truss: take each look afresh at PERCEIVE, not on the way to the bin (config "
+                              "harvest.look_ahead)", flag="--no-look-ahead")
 
 
 def cmd_demo(o: DemoOptions) -> int:
@@ -151,7 +156,7 @@ def _bench_hil(o: BenchOptions) -> int:
         if tier not in TIERS:
             raise CliError(f"--tier: unknown tier {tier!r}: choose from {', '.join(TIERS)}")
         res = bench_truss(seeds(o.seeds or "1000000:20"), out, policy, seg, tier=tier, order=o.order,
-                          stabilize=o.stabilize)
+                          stabilize=o.stabilize, return_speed_deg_s=o.return_speed_deg_s, look_ahead=o.look_ahead)
         write_json(res, o.json or str(out / "truss.json"))
         return 0
     if o.what == "hil" and (o.perturb_camera_mm > 0 or o.perception_noise_mm is not None):

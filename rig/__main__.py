@@ -69,8 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camera-tilt-deg", type=float, default=0.0, help="and turned this much about a random axis")
     p.add_argument("--camera-seed", type=int, default=0, help="seed of the camera's and the boards' offsets")
     p.add_argument("--render-process", action="store_true",
-                   help="render frames in a child process: frames taken while the arms move (target tracking) "
-                        "then do not stall the emulators")
+                   help="render frames in a child process: frames taken while the arms move (target tracking, "
+                        "a truss's looks on the way to the bin; --truss implies it) then do not stall the emulators")
     p.add_argument("--home-on-timeout", action="store_true",
                    help="a scene that timed out with the arms away from home: put them home for the next one (what "
                         "an operator would do; the scene line says operator_homed)")
@@ -83,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     start, count = (int(x) for x in args.scenes.split(":"))
     scenes = [] if args.empty else load_or_sample(list(range(start, start + count)), tier=args.tier)
     rig = SimulatedRig(bus=BusConfig(interface=args.can_interface, channel=args.can_channel),
-                       ports=(lc, ls, rc, rs), camera_port=args.camera_port, render_process=args.render_process)
+                       ports=(lc, ls, rc, rs), camera_port=args.camera_port,
+                       render_process=args.render_process or args.truss)  # a truss's looks come while an arm moves
     rig.world.tool_touches_truss = args.truss
     mount = _mount_camera(rig, args)
     stop = {"flag": False}

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.config import defaults
 from rig.bench_hil import ServiceRig, loop_stats, run_scenes
 from rig.hil import truss_totals
 
@@ -31,6 +32,19 @@ def render_wait(attempts: list[dict], start: float, end: float) -> float:
                if start <= a["started"] <= end)
 
 
+def state_medians(attempts: list[dict]) -> dict:
+    """Median seconds per state of `attempts` (records' rows), split into first fruits (with a
+    STABILIZE) and later ones; each with its count n."""
+    out = {}
+    for kind, rows in (("first", [a for a in attempts if "STABILIZE" in a["timings"]]),
+                       ("later", [a for a in attempts if "STABILIZE" not in a["timings"]])):
+        states = sorted({k for a in rows for k in a["timings"]}, key=lambda k: min(
+            list(a["timings"]).index(k) for a in rows if k in a["timings"]))
+        out[kind] = {"n": len(rows), **{k: round(float(np.median([a["timings"][k] for a in rows
+                                                                    if k in a["timings"]])), 3) for k in states}}
+    return out
+
+
 #: s: the arms stay home this long before the rig moves to the next plant (a truss's first fruit
 #: that fails is tried again from home: the arms set out again within a look, 1-3 s here)
 HOME_DWELL_S = 6.0
@@ -38,8 +52,10 @@ HOME_DWELL_S = 6.0
 
 def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | None, tier: str = "greenhouse",
                 order: str = "top-down", stabilize: bool = True, scene_timeout: float = 100.0,
-                progress: bool = True) -> dict:
-    """Harvest the truss of each seed of `tier` through the HIL stack; returns the report."""
+                progress: bool = True, return_speed_deg_s: float | None = None, look_ahead: bool = True) -> dict:
+    """Harvest the truss of each seed of `tier` through the HIL stack; returns the report.
+    `return_speed_deg_s`, `look_ahead`: the service's `harvest.return_speed_deg_s` (None: the
+    schema's) and `harvest.look_ahead`."""
 
     from controller.records import RecordStore, truss_summary
 
@@ -48,7 +64,8 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
                     stabilize=stabilize, max_identical_failures=0,
                     rig_args=("--tier", tier, "--truss", "--idle-timeout", "25", "--home-dwell",
                               str(HOME_DWELL_S)),
-                    harvest={"mode": "truss", "truss_order": order})
+                    harvest={"mode": "truss", "truss_order": order, "look_ahead": look_ahead,
+                             **({} if return_speed_deg_s is None else {"return_speed_deg_s": return_speed_deg_s})})
     scenes = run_scenes(sr, len(seeds), "trusses", progress)
     store = RecordStore(sr.db)
     try:
@@ -62,8 +79,11 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
     no_render = [(s["s"] - render_wait(attempts, s["started"], s["started"] + s["s"])) / t["ripe_picked"]
                  for s, t in zip(scenes, tallies) if t.get("ripe_picked") and "started" in s]
     fruit_cycle = [sum(a["timings"].values()) for a in attempts if a["outcome"] == "success"]
+    ahead = [(a.get("phases") or {}).get("look_ahead") for a in attempts if a["timings"].get("PERCEIVE") is not None]
     report = {
         "seeds": f"{seeds[0]}:{len(seeds)}", "tier": tier, "order": order, "stabilize": stabilize,
+        "return_speed_deg_s": return_speed_deg_s or defaults()["harvest"]["return_speed_deg_s"],
+        "look_ahead": look_ahead,
         "policy": str(policy), "segmenter": str(segmenter) if segmenter else "simulator mask",
         "trusses": len(scenes),
         **truss_totals(tallies),
@@ -76,6 +96,11 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
         # of which each look waited for the simulated camera (a render here, one frame on the robot)
         "frame_wait_s": _percentiles([a["phases"]["frame_ms"] / 1000 for a in attempts
                                       if "frame_ms" in (a.get("phases") or {})]),
+        # where a picked fruit's time went: the median of each state, for the first fruits of the
+        # trusses (both arms set out) and for the later ones (the branch held)
+        "state_s": state_medians([a for a in attempts if a["outcome"] == "success"]),
+        # how the looks of the later fruits went: taken on the way to the bin, or why not
+        "looks_ahead": {k: ahead.count(k) for k in sorted({str(v) for v in ahead})},
         "service_trusses": truss_summary(trusses),
         "wall_s": time.monotonic() - t0,
     }

@@ -140,6 +140,11 @@ class CameraServer:
         #: calibration board carried by a tool, rig/board.py)
         self.decorations: list[Callable[[HarvestWorld, np.ndarray], None]] = []
 
+    @property
+    def renders_in_child(self) -> bool:
+        """Whether undecorated frames render in a child process (`render_process`)."""
+        return self._worker is not None
+
     def start(self) -> "CameraServer":
         threading.Thread(target=self._accept, name="camera-server", daemon=True).start()
         return self

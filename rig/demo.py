@@ -101,7 +101,7 @@ def run_demo(episodes: int, out: Path, start_seed: int = 1_000_000, policy: str 
     store = RecordStore(out / "records.sqlite")
     dashboard, line = start_dashboard(out)
     print(line, file=sys.stderr, flush=True)
-    rig = SimulatedRig()
+    rig = SimulatedRig(render_process=truss)  # a truss's looks are taken while the tomato arm moves
     records, pictured = [], False
     t0 = time.perf_counter()
     live = controls = None

@@ -302,7 +302,13 @@ class SimulatedRig:
                            segment=None, truss: bool = False) -> Harvester:
         """The controller on the rig's real interfaces; `segment` (rgb → mask, e.g. the ONNX
         segmenter) replaces the simulator's ground-truth mask. `truss`: a `TrussHarvester` (whole
-        trusses; the tomato gripper may then touch every fruit of the truss)."""
+        trusses; the tomato gripper may then touch every fruit of the truss; its looks come while
+        the tomato arm moves, so the camera must render in a child process, or `config` must not
+        take looks ahead)."""
+        cfg = config or hil_harvest_config()
+        if truss and cfg.look_ahead and not self.camera.renders_in_child:
+            raise ValueError("a truss harvest looks while the tomato arm moves: an in-process render would stall "
+                             "the emulators; SimulatedRig(render_process=True), or look_ahead=False")
         left = JakaTcpDriver("127.0.0.1", self.emu.left.command_port, self.emu.left.state_port, name="left")
         right = JakaTcpDriver("127.0.0.1", self.emu.right.command_port, self.emu.right.state_port, name="right")
         arms = DualArmDriver(left, right)
@@ -314,7 +320,7 @@ class SimulatedRig:
         self._controller = (arms, grippers, camera)
         self.world.tool_touches_truss = truss
         kind = TrussHarvester if truss else Harvester
-        return kind(arms, grippers, camera, policy, Localizer, config=config or hil_harvest_config(),
+        return kind(arms, grippers, camera, policy, Localizer, config=cfg,
                     models=models, segment=segment, layout=getattr(policy, "layout", "relative"))
 
     def close(self) -> None:

@@ -45,12 +45,13 @@ def eval_segmenter(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, prog
     and the ripeness of every rendered fruit the segmenter finds as an instance (IoU ≥ 0.5)."""
     from tqdm import tqdm
 
-    from controller.photo_eval import match_fruits
+    from controller.photo_eval import match_fruits, ripe_gate
 
     seg = OnnxSegmenter(model)
     conf = np.zeros((len(CLASSES), len(CLASSES)), np.int64)
     r_conf = np.zeros((len(RIPENESS), len(RIPENESS)), np.int64)
     fruits = matched = 0
+    pairs = []
     t0 = time.perf_counter()
     with FrameRenderer(tier) as r:
         for seed in tqdm(seeds, desc="eval-seg", disable=not progress, mininterval=5):
@@ -66,6 +67,7 @@ def eval_segmenter(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, prog
                     matched += 1
                     got = out.fruit(m["matches"][a][0])
                     r_conf[RIPENESS.index(table[str(a)]["ripeness"]), RIPENESS.index(got.ripeness)] += 1
+                    pairs.append((table[str(a)]["ripeness"], got))
     out = seg_metrics(conf)
     out.update({"frames": len(seeds), "seeds": [seeds[0], len(seeds)], "tier": tier, "depth": depth,
                 "model": Path(model).name, "model_sha256": seg.card.get("sha256"), "resolution": [640, 480],
@@ -73,6 +75,7 @@ def eval_segmenter(seeds: list[int], model: str | Path = DEFAULT_SEGMENTER, prog
                 "fruits_shown": fruits, "fruit_recall": matched / fruits if fruits else float("nan"),
                 "ripeness_accuracy": float(np.trace(r_conf) / r_conf.sum()) if r_conf.sum() else float("nan"),
                 "ripeness_confusion": {"rows_rendered_cols_predicted": list(RIPENESS), "counts": r_conf.tolist()},
+                "ripe_gate": ripe_gate(pairs),
                 "wall_s": time.perf_counter() - t0,
                 "note": "synthetic frames rendered by sim/dataset.py, not real photos; fruits showing more than "
                         "8x8 px counted, matched at IoU >= 0.5"})

@@ -44,3 +44,14 @@ def test_a_scenes_render_wait_is_that_of_the_attempts_begun_within_it():
                 {"started": 131.0, "phases": {"frame_ms": 900.0}}, {"started": 112.0, "phases": {}}]
     assert abs(render_wait(attempts, 100.0, 130.0) - 2.7) < 1e-9  # the third began after the scene
     assert render_wait(attempts, 200.0, 230.0) == 0.0
+
+
+def test_state_medians_split_first_fruits_from_later_ones():
+    from rig.bench_truss import state_medians
+
+    first = {"PERCEIVE": 1.5, "ASSIGN": 0.0, "APPROACH": 3.0, "STABILIZE": 0.7, "PICK": 0.8, "RETREAT": 0.7, "BIN": 2.5}
+    later = [{"PERCEIVE": p, "APPROACH": 2.5, "PICK": 0.8, "RETREAT": 0.8, "BIN": 2.0} for p in (0.2, 0.6, 1.0)]
+    got = state_medians([{"timings": first}] + [{"timings": t} for t in later])
+    assert got["first"] == {"n": 1, **first}
+    assert got["later"]["n"] == 3 and got["later"]["PERCEIVE"] == 0.6 and list(got["later"])[1:] == list(later[0])
+    assert state_medians([]) == {"first": {"n": 0}, "later": {"n": 0}}

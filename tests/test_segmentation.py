@@ -118,6 +118,26 @@ def trained(tmp_path_factory):
     return d, run, args
 
 
+def test_a_ripe_call_less_sure_than_the_gate_is_turning_and_the_gate_is_scored():
+    from controller.photo_eval import ripe_gate
+    from controller.segmentation import FruitDetection, Segmentation
+
+    def fruit(k: int, probs: tuple) -> FruitDetection:
+        stage = ("green", "turning", "ripe")[int(np.argmax(probs))]
+        return FruitDetection(k, stage, probs, 100, (0, 0, 10, 10), (5.0, 5.0))
+
+    sure, unsure, turning = fruit(1, (0.0, 0.1, 0.9)), fruit(2, (0.0, 0.4, 0.6)), fruit(3, (0.1, 0.8, 0.1))
+    assert [f.stage(0.7) for f in (sure, unsure, turning)] == ["ripe", "turning", "turning"]
+    assert [f.stage() for f in (sure, unsure, turning)] == ["ripe", "ripe", "turning"]
+    inst = np.array([[1, 2, 3, 0]], np.int32)
+    seg = Segmentation(mask=(inst > 0).astype(np.uint8), instances=inst, fruits=[sure, unsure, turning])
+    assert seg.ripeness_map().tolist() == [[2, 2, 1, -1]] and seg.ripeness_map(0.7).tolist() == [[2, 1, 1, -1]]
+    gate = ripe_gate([("ripe", sure), ("turning", unsure), ("ripe", unsure), ("turning", turning)], (0.5, 0.7))
+    assert gate["unripe"] == 2 and gate["ripe"] == 2
+    assert gate["0.50"] == {"unripe_called_ripe": 1, "ripe_kept": 1.0}
+    assert gate["0.70"] == {"unripe_called_ripe": 0, "ripe_kept": 0.5}
+
+
 @pytest.mark.slow
 def test_training_writes_checkpoints_curves_and_resumes(trained):
     from sim.train_seg import SegArgs, train_segmenter

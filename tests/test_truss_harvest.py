@@ -97,6 +97,20 @@ def test_the_next_fruit_hangs_from_the_held_peduncle(truss_frame):
     assert isinstance(ripe, Target) and np.linalg.norm(ripe.tomato_center - top.tomato_center) < 1e-9
 
 
+def test_a_first_look_after_a_failed_try_takes_another_fruit_of_the_truss_if_it_has_one(truss_frame):
+    scene, loc, depth, mask = truss_frame
+    first = loc.locate(depth, mask)
+    centres = np.array([f.center for f in scene.truss.fruits])
+    other = loc.locate(depth, mask, avoid=[first.tomato_center])
+    assert isinstance(other, Target) and np.linalg.norm(other.tomato_center - first.tomato_center) > 0.03
+    assert np.linalg.norm(centres - other.tomato_center, axis=1).min() < 0.006  # of the same truss
+    assert other.tomato_center[2] < first.tomato_center[2]  # the next one down
+    # the truss offers no other: the failed one is taken again
+    every = [np.asarray(f["center"]) for f in first.details["truss_fruits"]]
+    again = loc.locate(depth, mask, avoid=every)
+    assert isinstance(again, Target) and np.linalg.norm(again.tomato_center - first.tomato_center) < 1e-9
+
+
 def test_a_fruit_hidden_behind_the_arm_is_remembered_and_one_gone_is_not(truss_frame):
     """After the first pick something near the camera (the arm holding the truss) hides every
     other fruit: the truss's fruits as the first look saw them are still the candidates, the
@@ -199,19 +213,33 @@ def test_an_older_database_gains_the_truss_table_and_keeps_its_rows(tmp_path):
 
 def test_a_truss_harvest_on_the_rig_picks_and_brings_both_arms_home():
     """A one-fruit truss (a simple scene): the pick, the tomato arm to the bin alone, the second
-    look finds nothing left, the branch arm lets go and comes home."""
+    look (taken on the way to the bin, once the arm no longer hides the truss) finds nothing
+    left, the branch arm lets go and comes home."""
     from rig.hil import SimulatedRig
     from sim.scenebank import load_or_sample
 
-    rig = SimulatedRig()
+    rig = SimulatedRig(render_process=True)
     try:
         h = rig.connect_controller(hint_policy(), truss=True)
         scene = load_or_sample([1_000_000])[0]
         rig.load(scene)
         time.sleep(0.1)
+        looks, taken = [], h._taken_ahead
+
+        def spy(att, ahead, deadline):
+            got = taken(att, ahead, deadline)
+            looks.append((dict(att.phases), ahead.look.q.copy() if ahead.look else None))
+            return got
+        h._taken_ahead = spy
         res = h.harvest_truss("t")
         assert res.outcome == "done", (res.end_cause, [(a.failure_state, a.failure_cause) for a in res.fruits])
         assert res.picked == 1 and rig.picked and len(res.fruits) == 1
+        assert len(looks) == 1 and looks[0][0]["look_ahead"] == "taken", looks
+        # asked for on the way: the tomato arm still away from the bin, and not in front of the truss
+        q_asked = looks[0][1]
+        k = 0 if res.fruits[0].tomato_arm == "left" else 1
+        assert np.abs(q_asked[6 * k: 6 * k + 6] - DEFAULT_MODEL.home_dual()[6 * k: 6 * k + 6]).max() > np.radians(1)
+        assert looks[0][0]["frame_ms"] < looks[0][0]["look_ahead_frame_ms"]
         assert list(res.fruits[0].timings) == ["PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE", "PICK", "RETREAT", "BIN"]
         assert res.home_s is not None and res.seconds > res.home_s
         q = rig.emu.shared.q
@@ -232,7 +260,7 @@ def test_a_first_fruit_that_fails_is_tried_again_from_home_with_a_fresh_look():
     from sim.scenebank import load_or_sample
 
     scene = load_or_sample([1_000_000])[0]
-    rig = SimulatedRig()
+    rig = SimulatedRig(render_process=True)
     try:
         for tries in (2, 1):
             cfg = dataclasses.replace(hil_harvest_config(), truss_first_tries=tries)
@@ -286,7 +314,7 @@ def test_an_estop_mid_truss_stops_both_arms_and_the_record_keeps_the_pick(tmp_pa
     from rig.hil import SimulatedRig
     from sim.scenebank import load_or_sample
 
-    rig = SimulatedRig()
+    rig = SimulatedRig(render_process=True)
     try:
         h = rig.connect_controller(hint_policy(), truss=True)
         rig.load(load_or_sample([1_000_001])[0])
@@ -331,7 +359,7 @@ def test_a_later_fruit_that_fails_is_left_and_the_truss_goes_on():
     from rig.hil import SimulatedRig, hil_harvest_config
     from sim.scenebank import load_or_sample
 
-    rig = SimulatedRig()
+    rig = SimulatedRig(render_process=True)
     try:
         cfg = dataclasses.replace(hil_harvest_config(), truss_max_fruits=2)
         h = rig.connect_controller(hint_policy("goal", "goal"), config=cfg, truss=True)
