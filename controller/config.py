@@ -203,7 +203,7 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
         "stabilize": Key(bool, True, "the branch arm holds the peduncle during the pick (false: it only goes there)"),
         "pick": Key(list, ["ripe"], "ripeness stages to pick (green, turning, ripe); fruits at other stages are "
                     "left and recorded as seen (needs a segmenter that tells ripeness)", _ripeness_list),
-        "ripe_min_probability": Key(float, 0.8, "a fruit counts as ripe only when the segmenter's mean probability of "
+        "ripe_min_probability": Key(float, 0.7, "a fruit counts as ripe only when the segmenter's mean probability of "
                                     "ripe over its pixels is at least this (below it: turning, left)", rng(0.0, 1.0)),
         "mode": Key(str, "fruit", "fruit: one fruit an attempt, both arms home after it; truss: every fruit of the "
                     "truss in view that `pick` allows, the branch held throughout (controller/truss_harvest.py)",

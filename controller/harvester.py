@@ -71,7 +71,7 @@ class HarvestConfig:
     pick: tuple[str, ...] = ("ripe",)
     #: a fruit counts as ripe only when the segmenter's mean probability of ripe over its pixels is
     #: at least this (config `harvest.ripe_min_probability`; below it the fruit is turning)
-    ripe_min_probability: float = 0.8
+    ripe_min_probability: float = 0.7
     min_confidence: float = 0.2
     #: a whole truss (controller/truss_harvest.py; config `harvest.truss_*`): the order the fruits
     #: are picked in ("top-down" | "nearest"), the most fruits one truss may give, how many later

@@ -152,3 +152,17 @@ def test_config_check_refuses_a_tampered_policy(tmp_path, capsys):
     assert main(["config", "check", str(path)]) == 2
     assert "SHA-256" in capsys.readouterr().err
 
+
+
+def test_the_harvest_config_defaults_are_the_schemas():
+    """A harvester made without the service (the rig, the demo) decides as the service would."""
+    import math
+
+    from controller.harvester import HarvestConfig
+
+    h, hc = defaults()["harvest"], HarvestConfig()
+    assert hc.pick == tuple(h["pick"]) and hc.stabilize == h["stabilize"] and hc.look_ahead == h["look_ahead"]
+    assert hc.ripe_min_probability == h["ripe_min_probability"] and hc.truss_order == h["truss_order"]
+    assert (hc.truss_max_fruits, hc.truss_max_failures, hc.truss_first_tries, hc.truss_fruit_tries) == (
+        h["truss_max_fruits"], h["truss_max_failures"], h["truss_first_tries"], h["truss_fruit_tries"])
+    assert math.isclose(hc.return_speed, math.radians(h["return_speed_deg_s"]))
