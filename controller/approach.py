@@ -86,7 +86,8 @@ class ApproachController:
         its target is wherever its TCP is at `q0`, and only the other arm moves. `tick()`: called
         while the observation's slow set-up runs (`ObservationBuilder.prepare`), e.g. the watchdog.
         `obstacles`: the obstacle cloud of the look the targets come from, targets still in it (the
-        ``obstacle`` layout's observation needs it; the targets' surroundings are taken out here)."""
+        ``obstacle`` layout's observation needs it, a routing goal hint goes around it; the targets'
+        surroundings are taken out here)."""
         self.policy, self.builder, self.limits = policy, builder, limits
         self.held = held
         if held is not None:
@@ -101,7 +102,7 @@ class ApproachController:
         if obstacles is not None:
             obstacles = obstacles.without_targets(self.tomato_center, self.branch_point)
         builder.prepare(self.tomato_center, self.branch_point, tomato_arm, tick,  # slow IK now, not in a cycle
-                        obstacles=obstacles)
+                        obstacles=obstacles, q12=q0)
         self.guard = SafetyGuard(safety)
         self.guard.seed(q0)
         self.smoother = Smoother(q0, period=period)

@@ -219,6 +219,9 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
                                   "alone each time) before the truss ends", rng(0, 30)),
         "look_ahead": Key(bool, True, "truss mode: take the next fruit's look on the way to the bin, once the tomato "
                           "arm no longer hides the truss (controller/lookahead.py)"),
+        "route": Key(bool, True, "the goal hint checks its way to the pre-grasp against the plant that the look's depth "
+                     "cloud shows and goes around it: another approach or a via configuration (controller/route.py; "
+                     "policies that read the goal hint)"),
         "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin and home "
                                   "(deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
     },

@@ -29,6 +29,7 @@ from controller.observation import ObservationBuilder
 from controller.obstacles import ObstacleCloud, cloud_from_depth
 from controller.perception import NoTarget, Target
 from controller.robot_model import DEFAULT_MODEL
+from controller.route import DEFAULT_ROUTE
 from controller.safety import SafetyLimits, Status
 from controller.smoothing import Smoother
 from controller.task import DEFAULT_TASK, assign_arms
@@ -86,6 +87,9 @@ class HarvestConfig:
     return_speed: float = math.radians(90)
     #: truss mode: take the next fruit's look on the way to the bin (controller/lookahead.py)
     look_ahead: bool = True
+    #: the goal hint goes around the plant the look's depth cloud shows (controller/route.py;
+    #: config `harvest.route`; policies whose observation has the goal hint)
+    route: bool = True
     rate_hz: float = DEFAULT_TASK.rate_hz
     realtime: bool = False
     #: the robot PC's limits (the config schema's defaults); the simulated rig passes its own
@@ -153,8 +157,9 @@ class Harvester:
         self.cfg = config or HarvestConfig()
         self.kin = DualArmKinematics()
         self.home = DEFAULT_MODEL.home_dual()  # rad, where every attempt starts and ends
-        self.builder = ObservationBuilder(layout, self.kin)
-        self.look_cloud: ObstacleCloud | None = None  # the plant as the last PERCEIVE saw it (obstacle layout)
+        self.builder = ObservationBuilder(layout, self.kin, route=DEFAULT_ROUTE if self.cfg.route else None)
+        #: the plant as the last PERCEIVE saw it (the obstacle layout's, and the routing goal hint's)
+        self.look_cloud: ObstacleCloud | None = None
         self.models = models or {}
         self.on_status = on_status or (lambda s: None)
         self.healthy = healthy or (lambda: None)
@@ -416,9 +421,9 @@ class Harvester:
 
     def _remember_look(self, frame) -> None:
         """Keep the plant as this frame shows it (`controller.obstacles`) for the next approach's
-        observation, when the policy's layout reads one; the arms are where they were for the frame
-        (where they were as a look-ahead asked for it, or are now)."""
-        if not self.builder.needs_obstacles:
+        observation, when the policy's layout reads one or its goal hint routes around the plant; the
+        arms are where they were for the frame (where they were as a look-ahead asked for it, or are now)."""
+        if not self.builder.uses_obstacles:
             return
         q = self._look_q if self._look_q is not None else self._joints()[0]
         self.look_cloud = None  # a frame that gives no cloud leaves none behind from an earlier look

@@ -36,6 +36,7 @@ import numpy as np
 from controller.kinematics import DualArmKinematics, matrix_to_rpy
 from controller.obstacles import ARM_POINTS, DEFAULT_OBSTACLES, FEATURES_PER_POINT, ObstacleCloud, arm_points
 from controller.pregrasp import GoalHint
+from controller.route import RouteSpec
 from controller.task import DEFAULT_TASK, TaskSpec, other_arm
 
 LAYOUTS = ("relative", "paper", "goal", "obstacle")
@@ -143,11 +144,13 @@ class ObservationBuilder:
     """Builds observations from joint readings and target positions (rad, m, robot frame)."""
 
     def __init__(self, layout: str = "relative", kin: DualArmKinematics | None = None,
-                 task: TaskSpec = DEFAULT_TASK) -> None:
+                 task: TaskSpec = DEFAULT_TASK, route: RouteSpec | None = None) -> None:
+        """`route`: check the goal hint's way against the look's cloud and go around the plant
+        (`controller.route`; layouts with a goal hint only)."""
         self.layout = get_layout(layout)
         self.kin = kin or DualArmKinematics()
         self.task = task
-        self.goal = GoalHint(self.kin, task.dq_max) if self.layout.goal_hint_indices else None
+        self.goal = GoalHint(self.kin, task.dq_max, route=route) if self.layout.goal_hint_indices else None
         self.obstacles: ObstacleCloud | None = None
         self.obstacle_spec = DEFAULT_OBSTACLES
 
@@ -156,18 +159,27 @@ class ObservationBuilder:
         """Whether `prepare` must be given the look's obstacle cloud (the ``obstacle`` layout)."""
         return self.layout.name == "obstacle"
 
+    @property
+    def uses_obstacles(self) -> bool:
+        """Whether `prepare` reads the look's obstacle cloud (the ``obstacle`` layout, or a goal hint
+        that routes around the plant)."""
+        return self.needs_obstacles or (self.goal is not None and self.goal.route_spec is not None)
+
     def prepare(self, tomato: np.ndarray, branch: np.ndarray, tomato_arm: str,
-                tick: Callable[[], None] | None = None, obstacles: ObstacleCloud | None = None) -> None:
+                tick: Callable[[], None] | None = None, obstacles: ObstacleCloud | None = None,
+                q12: np.ndarray | None = None) -> None:
         """Do now the slow part of the first observation of these targets (the goal layout's IK);
         `tick()` is called every ~0.1 s of it (a watchdog's keep-alive). `obstacles`: the cloud of
-        the look these targets come from; the ``obstacle`` layout refuses to go on without one."""
+        the look these targets come from (its targets' surroundings out); the ``obstacle`` layout
+        refuses to go on without one. `q12` (rad, model order): the joints the approach starts
+        from, for the goal hint's route (without them, or without a cloud, it keeps its direct line)."""
         if self.needs_obstacles:
             if obstacles is None:
                 raise ValueError("the obstacle layout needs the look's obstacle cloud; none was given")
             self.obstacles = obstacles
         if self.goal is not None:
             self.goal.prepare({tomato_arm: np.asarray(tomato, float), other_arm(tomato_arm): np.asarray(branch, float)},
-                              tick)
+                              tick, q12=q12, obstacles=None if obstacles is None else obstacles.points)
 
     def build(self, q12: np.ndarray, tomato: np.ndarray, branch: np.ndarray, tomato_arm: str) -> np.ndarray:
         """Observation (float32) for joints `q12` (model order) and targets, with `tomato_arm` role."""

@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
                            truss_first_tries=cfg["harvest"]["truss_first_tries"],
                            truss_fruit_tries=cfg["harvest"]["truss_fruit_tries"],
                            return_speed=math.radians(cfg["harvest"]["return_speed_deg_s"]),
-                           look_ahead=cfg["harvest"]["look_ahead"],
+                           look_ahead=cfg["harvest"]["look_ahead"], route=cfg["harvest"]["route"],
                            tracking=TrackingLimits.from_config(cfg["tracking"]))
         wd = Watchdog()
         localizer = noisy_localizer(Localizer, cfg["bench"]["localisation_noise_mm"] / 1000, cfg["bench"]["noise_seed"])

@@ -35,6 +35,8 @@ class EvalOptions:
     target_noise_mm: float = option(0.0, "std of a per-episode offset of the observed targets (mm)", min=0.0)
     close_in_mm: float | None = option(None, "after each success, run the controller's close-in to this radius "
                                        "and report contacts (mm)", above=0.0)
+    route: bool = option(False, "the goal hint goes around the plant that the look's depth cloud shows, as on the "
+                                "robot with policy.route (controller.route); policies that read the goal hint only")
 
 
 @dataclass
@@ -133,6 +135,7 @@ def run_training(module: str, function: str, args, folder: Path) -> int:
 
 
 def cmd_eval(o: EvalOptions) -> int:
+    from controller.observation import get_layout
     from controller.runtime import ModelError
 
     seed_list = seeds(o.seeds)
@@ -155,9 +158,13 @@ def cmd_eval(o: EvalOptions) -> int:
             policy, layout, label = load_policy(o.policy)
         except (ValueError, FileNotFoundError, ModelError) as exc:
             raise CliError(str(exc)) from None
+    if o.route and (env is not None or not get_layout(layout).goal_hint_indices):
+        raise CliError(f"--route steers the goal hint; the {o.policy} policy does not read one")
     res = evaluate(policy, seed_list, layout=layout, target_noise=o.target_noise_mm / 1000.0, progress=True,
-                   close_in_radius=None if o.close_in_mm is None else o.close_in_mm / 1000.0, tier=o.tier, env=env)
+                   close_in_radius=None if o.close_in_mm is None else o.close_in_mm / 1000.0, tier=o.tier, env=env,
+                   route=o.route)
     res["policy"] = label
+    res["route"] = o.route
     if planner is not None:
         res["plan_status"] = planner.statuses
         env.close()

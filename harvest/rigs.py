@@ -75,6 +75,8 @@ class BenchOptions:
                                               min=10.0, max=180.0)
     look_ahead: bool = option(True, "truss: take each look afresh at PERCEIVE, not on the way to the bin (config "
                               "harvest.look_ahead)", flag="--no-look-ahead")
+    route: bool = option(True, "hil, truss: the goal hint keeps its direct line, blind to the plant (config "
+                         "harvest.route)", flag="--no-route")
 
 
 def cmd_demo(o: DemoOptions) -> int:
@@ -156,7 +158,8 @@ def _bench_hil(o: BenchOptions) -> int:
         if tier not in TIERS:
             raise CliError(f"--tier: unknown tier {tier!r}: choose from {', '.join(TIERS)}")
         res = bench_truss(seeds(o.seeds or "1000000:20"), out, policy, seg, tier=tier, order=o.order,
-                          stabilize=o.stabilize, return_speed_deg_s=o.return_speed_deg_s, look_ahead=o.look_ahead)
+                          stabilize=o.stabilize, return_speed_deg_s=o.return_speed_deg_s, look_ahead=o.look_ahead,
+                          route=o.route)
         write_json(res, o.json or str(out / "truss.json"))
         return 0
     if o.what == "hil" and (o.perturb_camera_mm > 0 or o.perception_noise_mm is not None):
@@ -194,7 +197,7 @@ def _bench_hil(o: BenchOptions) -> int:
         if not loads or min(loads) < 0 or max(loads) > 16:
             raise CliError(f"--loads: each between 0 and 16, got {o.loads!r}")
         res = bench_hil(seeds(o.seeds or f"1000000:{o.episodes or 20}"), out, policy, seg, stabilize=o.stabilize,
-                        tier=tier, track=o.track, loads=loads)
+                        tier=tier, track=o.track, loads=loads, route=o.route)
     else:
         res = soak(o.minutes, out, policy, seg)
     write_json(res, o.json or str(out / f"{o.what}.json"))

@@ -235,24 +235,27 @@ def run_hil_condition(workdir: Path, seeds: list[int], policy: Path, segmenter: 
 
 
 def bench_hil(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | None, loads=(0, 1),
-              stabilize: bool = True, tier: str = "simple", track: bool = False) -> dict:
+              stabilize: bool = True, tier: str = "simple", track: bool = False, route: bool = True) -> dict:
     """HIL success and loop timing with and without CPU load, and `harvest eval` on the same scenes
     of `tier`. `stabilize=False`: the branch arm does not hold the peduncle (`--no-stabilize`);
-    `track`: the service re-perceives the targets during the approach (`--track`)."""
+    `track`: the service re-perceives the targets during the approach (`--track`); `route`: the
+    service's `harvest.route`, and `harvest eval --route` where the policy reads the goal hint."""
+    from controller.observation import get_layout
     from controller.runtime import OnnxPolicy
     from sim.evaluate import evaluate
 
+    onnx = OnnxPolicy(policy)
+    routes = route and bool(get_layout(onnx.layout).goal_hint_indices)
     report: dict = {"seeds": f"{seeds[0]}:{len(seeds)}", "policy": str(policy),
                     "segmenter": str(segmenter) if segmenter else "simulator mask", "stabilize": stabilize,
-                    "tier": tier, "tracking": track, "conditions": {}}
-    onnx = OnnxPolicy(policy)
-    ev = evaluate(onnx, seeds, layout=onnx.layout, progress=True, tier=tier)
+                    "tier": tier, "tracking": track, "route": routes, "conditions": {}}
+    ev = evaluate(onnx, seeds, layout=onnx.layout, progress=True, tier=tier, route=routes)
     report["eval_success_rate"] = ev["success_rate"]
     report["eval_failed_scenes"] = ev["failed_seeds"]
     for load in loads:
         res = run_hil_condition(out_dir / f"load{load}", seeds, policy, segmenter, load, stabilize=stabilize,
                                 rig_args=("--tier", tier) + (("--render-process",) if track else ()),
-                                extra="[tracking]\nenabled = true\n" if track else "")
+                                extra="[tracking]\nenabled = true\n" if track else "", harvest={"route": route})
         res["difference_from_eval_points"] = 100 * (res["success_rate"] - ev["success_rate"])
         report["conditions"][f"load{load}"] = res
     return report

@@ -52,10 +52,11 @@ HOME_DWELL_S = 6.0
 
 def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | None, tier: str = "greenhouse",
                 order: str = "top-down", stabilize: bool = True, scene_timeout: float = 100.0,
-                progress: bool = True, return_speed_deg_s: float | None = None, look_ahead: bool = True) -> dict:
+                progress: bool = True, return_speed_deg_s: float | None = None, look_ahead: bool = True,
+                route: bool = True) -> dict:
     """Harvest the truss of each seed of `tier` through the HIL stack; returns the report.
-    `return_speed_deg_s`, `look_ahead`: the service's `harvest.return_speed_deg_s` (None: the
-    schema's) and `harvest.look_ahead`."""
+    `return_speed_deg_s`, `look_ahead`, `route`: the service's `harvest.return_speed_deg_s` (None:
+    the schema's), `harvest.look_ahead` and `harvest.route`."""
 
     from controller.records import RecordStore, truss_summary
 
@@ -64,7 +65,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
                     stabilize=stabilize, max_identical_failures=0,
                     rig_args=("--tier", tier, "--truss", "--idle-timeout", "25", "--home-dwell",
                               str(HOME_DWELL_S)),
-                    harvest={"mode": "truss", "truss_order": order, "look_ahead": look_ahead,
+                    harvest={"mode": "truss", "truss_order": order, "look_ahead": look_ahead, "route": route,
                              **({} if return_speed_deg_s is None else {"return_speed_deg_s": return_speed_deg_s})})
     scenes = run_scenes(sr, len(seeds), "trusses", progress)
     store = RecordStore(sr.db)
@@ -84,6 +85,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
         "seeds": f"{seeds[0]}:{len(seeds)}", "tier": tier, "order": order, "stabilize": stabilize,
         "return_speed_deg_s": return_speed_deg_s or defaults()["harvest"]["return_speed_deg_s"],
         "look_ahead": look_ahead,
+        "route": route,
         "policy": str(policy), "segmenter": str(segmenter) if segmenter else "simulator mask",
         "trusses": len(scenes),
         **truss_totals(tallies),

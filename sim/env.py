@@ -22,6 +22,7 @@ import numpy as np
 from controller.kinematics import DualArmKinematics
 from controller.observation import ObservationBuilder
 from controller.robot_model import DEFAULT_MODEL, DualArmModel
+from controller.route import DEFAULT_ROUTE
 from controller.seeds import HELD_OUT, TEST_SEED_START, TRAIN_SEEDS, VALIDATION_SEEDS  # noqa: F401
 from controller.task import DEFAULT_TASK, TaskSpec, branch_line_distance, other_arm, tomato_angle
 from sim.scene import Scene
@@ -59,6 +60,8 @@ class EnvConfig:
     #: > 0: a residual policy's environment: the action is a correction on the observation's goal
     #: hint, executed as clip(goal hint + residual × action, -1, 1) (`sim.networks.compose_residual`)
     residual: float = 0.0
+    #: the goal hint goes around the plant the look's cloud shows (`controller.route`)
+    route: bool = False
 
 
 class DualArmHarvestEnv(gym.Env):
@@ -72,7 +75,8 @@ class DualArmHarvestEnv(gym.Env):
         self.cfg = config or EnvConfig()
         self.task = task
         self.kin = DualArmKinematics(model)
-        self.obs_builder = ObservationBuilder(self.cfg.layout, self.kin, task)
+        self.obs_builder = ObservationBuilder(self.cfg.layout, self.kin, task,
+                                              route=DEFAULT_ROUTE if self.cfg.route else None)
         self.sampler = sampler_for(check_tier(self.cfg.tier), model=model, task=task)
         self.world = self.sampler.world
         self._scenes = {s.seed: s for s in (scenes or [])}
@@ -118,11 +122,12 @@ class DualArmHarvestEnv(gym.Env):
         self._metrics = self.measure(self.q)
         self.trace: list[dict] = [self._metrics]
         seen = self.observed_targets()
-        look = self.look() if self.obs_builder.needs_obstacles else None
+        look = self.look() if self.obs_builder.uses_obstacles else None
         t0 = time.perf_counter()
         if look is not None:  # what the camera saw at PERCEIVE, less the seen targets
             self.cloud = look.without_targets(seen["tomato"], seen["branch"])
-        self.obs_builder.prepare(seen["tomato"], seen["branch"], self.tomato_arm, obstacles=self.cloud)  # a new approach
+        self.obs_builder.prepare(seen["tomato"], seen["branch"], self.tomato_arm, obstacles=self.cloud,
+                                 q12=self.q)  # a new approach
         # s, the observation's set-up: the goal layout's IK, the obstacle layout's cloud from its depth image
         self.setup_s = time.perf_counter() - t0 + (self.look_s if look is not None else 0.0)
         return self._observe(), self._info(False, [])

@@ -72,7 +72,20 @@ def run_episode(env: DualArmHarvestEnv, policy: Policy, seed: int, target_noise:
         "inference_s": infer,
         "tomato_arm": info["tomato_arm"],
         "close_in": close_in(env, close_in_radius) if close_in_radius and info["is_success"] else None,
+        "setup_s": env.setup_s,
+        "routes": route_kinds(env),
     }
+
+
+def route_kinds(env: DualArmHarvestEnv) -> dict[str, str] | None:
+    """By role, how this episode's goal hint went round the plant (`controller.route.Route.kind`;
+    "none" where no clear route was found); None when the hint does not route."""
+    goal = env.obs_builder.goal
+    if goal is None or goal.route_spec is None:
+        return None
+    roles = {"tomato": env.tomato_arm, "branch": other_arm(env.tomato_arm)}
+    return {role: (goal.routes[arm].kind if goal.routes.get(arm) is not None else "none")
+            for role, arm in roles.items() if arm in goal.routes}
 
 
 def summarise(records: list[dict], wall_s: float) -> dict:
@@ -97,8 +110,26 @@ def summarise(records: list[dict], wall_s: float) -> dict:
         "inference_ms_per_episode": summarise_values([1000 * r["inference_s"] for r in records]),
         "wall_s": wall_s,
         "failed_seeds": [r["seed"] for r in records if not r["success"]][:50],
+        "setup_ms_per_episode": summarise_values([1000 * r["setup_s"] for r in records]),
+        **_route_summary(records),
         **_close_in_summary(records),
     }
+
+
+def _route_summary(records: list[dict]) -> dict:
+    """How often each arm's route was direct, turned, via or not found (`route_kinds`), and the
+    success rate of the episodes where either arm left its direct line."""
+    routed = [r for r in records if r.get("routes")]
+    if not routed:
+        return {}
+    kinds = {role: {} for role in ("tomato", "branch")}
+    for r in routed:
+        for role, kind in r["routes"].items():
+            kinds[role][kind] = kinds[role].get(kind, 0) + 1
+    detour = [r for r in routed if any(k != "direct" for k in r["routes"].values())]
+    return {"routes": {"by_role": kinds, "episodes_off_the_direct_line": len(detour),
+                       "success_rate_off_the_direct_line": (sum(r["success"] for r in detour) / len(detour))
+                       if detour else None}}
 
 
 def _close_in_summary(records: list[dict]) -> dict:
@@ -113,13 +144,14 @@ def _close_in_summary(records: list[dict]) -> dict:
 
 def evaluate(policy: Policy, seeds: list[int], layout: str = "relative", target_noise: float = 0.0,
              env: DualArmHarvestEnv | None = None, progress: bool = False,
-             close_in_radius: float | None = None, tier: str = "simple") -> dict:
-    """Run `policy` deterministically on every seed of `tier` (ideal simulator + optional target noise)."""
+             close_in_radius: float | None = None, tier: str = "simple", route: bool = False) -> dict:
+    """Run `policy` deterministically on every seed of `tier` (ideal simulator + optional target noise);
+    `route`: the goal hint goes around the plant (`EnvConfig.route`)."""
     own = env is None
     if env is None:
         from sim.scenebank import load_or_sample
 
-        env = DualArmHarvestEnv(EnvConfig(layout=layout, tier=tier),
+        env = DualArmHarvestEnv(EnvConfig(layout=layout, tier=tier, route=route),
                                 scenes=load_or_sample(seeds, progress=progress, tier=tier))
     t0 = time.perf_counter()
     it = seeds

@@ -80,7 +80,7 @@ def load_or_sample(seeds: list[int], sampler=None, progress: bool = False, tier:
             it = tqdm(missing, desc=f"sampling {tier} scenes", unit="scene")
         fresh = {seed: s.sample(seed) for seed in it}
     scenes = [fresh[seed] if seed in fresh else Scene.from_dict(have[seed]) for seed in seeds]
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")  # two processes may store the same scenes at once
     tmp.write_text(json.dumps([sc.to_dict() for sc in scenes]))
     os.replace(tmp, path)
     return scenes

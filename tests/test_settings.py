@@ -162,6 +162,7 @@ def test_the_harvest_config_defaults_are_the_schemas():
 
     h, hc = defaults()["harvest"], HarvestConfig()
     assert hc.pick == tuple(h["pick"]) and hc.stabilize == h["stabilize"] and hc.look_ahead == h["look_ahead"]
+    assert hc.route == h["route"]
     assert hc.ripe_min_probability == h["ripe_min_probability"] and hc.truss_order == h["truss_order"]
     assert (hc.truss_max_fruits, hc.truss_max_failures, hc.truss_first_tries, hc.truss_fruit_tries) == (
         h["truss_max_fruits"], h["truss_max_failures"], h["truss_first_tries"], h["truss_fruit_tries"])
