@@ -497,6 +497,11 @@ class Harvester:
                                  att.tomato_arm, q0, self.cfg.approach, self.cfg.safety,
                                  period=1.0 / self.cfg.rate_hz, held=held, tick=self.healthy,
                                  obstacles=self.look_cloud)
+        goal = self.builder.goal
+        if goal is not None and goal.route_spec is not None and self.look_cloud is not None:
+            # how each arm goes round the plant (controller/route.py), and what finding it took
+            att.phases["route_ms"] = 1000 * goal.route_s
+            att.phases["routes"] = {arm: (r.kind if r is not None else "none") for arm, r in goal.routes.items()}
         loop = RealtimeLoop(self.cfg.rate_hz)
         self.current_loop = loop
         path.append(q0.copy())

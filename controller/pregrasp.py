@@ -7,7 +7,7 @@ The controller computes the pre-grasp from the target alone (no scene knowledge)
 runs from the arm's base to the target, level in plan view and tilted down by `pitch`; the
 IK solution closest to home is kept, so an arm never swaps elbow or wrist on the way.
 
-``GoalHint` is that two-legged controller in action units. It solves its IK (~0.2 s an arm) once
+`GoalHint` is that two-legged controller in action units. It solves its IK (~0.2 s an arm) once
 per approach (`prepare`, before a real-time loop starts) and keeps the solution while the target
 moves by less than `refresh` (perception noise), solving again past that. Given the look's
 obstacle cloud and a `RouteSpec`, it checks the first leg and the way in against the plant and

@@ -162,6 +162,8 @@ def test_a_harvest_with_the_obstacle_layout_reads_the_plant_from_its_perceive_fr
     cam_z = (wall - cam[:3, 3]) @ cam[:3, 2]
     assert np.allclose(cam_z, 1.5, atol=1e-6)  # every point is on the wall the frame shows
     assert len(h.builder.obstacles) <= len(wall)
+    # the goal hint went round that cloud (harvest.route, on by default), and the record says how
+    assert att.phases["route_ms"] > 0 and set(att.phases["routes"].values()) <= {"direct", "turned", "via", "none"}
 
 
 def test_the_ray_cast_cloud_agrees_with_the_rendered_depth_the_robot_gets():
