@@ -121,16 +121,13 @@ class GoalHint:
         t0 = time.perf_counter()
         q12 = np.asarray(q12, float)
         first = None  # the first arm's way, step by step, for the second to keep clear of
-
-        def still(arm: str) -> bool:  # there already (it holds the truss), or no pre-grasp
-            pre = pres[arm]
-            q6 = q12[(0 if arm == "left" else 6):][:6]
-            return pre is None or float(np.linalg.norm(self.kin.tcp(arm, q6)[:3, 3] - pre.target)) <= self.near
-
-        for arm in sorted(pres, key=lambda a: not still(a)):  # an arm that stands still first: the other avoids it
-            pre, q6 = pres[arm], q12[(0 if arm == "left" else 6):][:6]
+        joints = {arm: q12[(0 if arm == "left" else 6):][:6] for arm in pres}
+        still = {arm: pre is None or float(np.linalg.norm(self.kin.tcp(arm, joints[arm])[:3, 3] - pre.target))
+                 <= self.near for arm, pre in pres.items()}  # there already (it holds the truss), or no pre-grasp
+        for arm in sorted(pres, key=lambda a: not still[a]):  # an arm that stands still first: the other avoids it
+            pre, q6 = pres[arm], joints[arm]
             sweep = ArmSweep(self.kin, arm)
-            if still(arm):
+            if still[arm]:
                 steps = q6[None]
             else:
                 route = plan_route(self.kin, arm, q6, pre.target, pre.q, pre.approach, self._obstacles, self.back,

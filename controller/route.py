@@ -121,7 +121,6 @@ class ArmSweep:
         d = np.linalg.norm(near[:, None, :] - closest, axis=2) - r[None]
         return float(d.min())
 
-
     def axis_points(self, qs: np.ndarray, spacing: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
         """Points along the moving capsules' axes, at most `spacing` m apart, for joints `qs` (n, 6):
         (n, P, 3) robot frame, and each point's capsule radius (P,)."""
