@@ -109,6 +109,20 @@ class DualArmDriver:
     def states(self) -> dict[str, ArmState]:
         return {k: d.state() for k, d in self.arms.items()}
 
+    def faults(self) -> dict[str, str]:
+        """What each faulted arm's controller says of its fault ("code message"), by arm name;
+        an arm whose state cannot be read says why."""
+        out = {}
+        for k, d in self.arms.items():
+            try:
+                s = d.state()
+            except DriverError as exc:
+                out[k] = f"state unreadable: {exc}"
+                continue
+            if s.faulted:
+                out[k] = " ".join(x for x in (s.error_code, s.error_msg, "e-stop" if s.estop else "") if x)
+        return out
+
     def joints(self) -> np.ndarray:
         s = self.states()
         return np.concatenate([s["left"].q, s["right"].q])

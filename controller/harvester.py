@@ -573,6 +573,9 @@ class Harvester:
         att.phases.update({f"{k}_ms": v for k, v in loop.timer.stats().items()})
         att.timings["APPROACH"] = round(time.monotonic() - t0, 4)
         if ctl.status is not None:
+            faults = self.arms.faults()
+            if faults:
+                att.phases["arm_faults"] = faults  # e.g. which parts met, in the arm's own words
             raise AttemptFailed("APPROACH", ctl.status.value)
         self._check_interrupt("APPROACH")
         if ctl.phase is not Phase.DONE:

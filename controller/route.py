@@ -102,9 +102,26 @@ class ArmSweep:
         b = np.einsum("ncij,cj->nci", fr, self.b_local[self.moving])[..., :3]
         return a, b
 
+    def fixed_gap(self, qs: np.ndarray) -> float:
+        """The smallest gap (m) between the moving capsules at any of `qs` (n, 6) and what the robot
+        stands on, which no camera look shows: the base plate (`plate_half_extents`, its top at
+        z = 0) and the floor (`ground_z`)."""
+        pts, radii = self.axis_points(qs)
+        m = self.kin.model
+        he = np.asarray(m.plate_half_extents, float)
+        out = np.maximum(np.abs(pts - np.array([0.0, 0.0, -he[2]])) - he, 0.0)
+        plate = np.linalg.norm(out, axis=-1) - radii
+        ground = pts[..., 2] - m.ground_z - radii
+        return float(min(plate.min(), ground.min()))
+
     def clearance(self, qs: np.ndarray, points: np.ndarray) -> float:
-        """The smallest gap (m) between the moving capsules at any of `qs` (n, 6) and `points` (N, 3);
-        +inf with no points near."""
+        """The smallest gap (m) between the moving capsules at any of `qs` (n, 6) and `points` (N, 3),
+        or the plate and floor (`fixed_gap`) where they are nearer."""
+        fixed = self.fixed_gap(qs)
+        return min(fixed, self._cloud_gap(qs, points))
+
+    def _cloud_gap(self, qs: np.ndarray, points: np.ndarray) -> float:
+        """`clearance` to the points alone; +inf with no points near."""
         if len(points) == 0:
             return math.inf
         a, b = self.place(qs)

@@ -60,6 +60,9 @@ _TRY_FIRST_AGAIN = ("APPROACH", "STABILIZE", "PICK", "RETREAT")
 _AVOID_AFTER = ("APPROACH", "PICK", "RETREAT")
 NEAR_PLANT_M = 0.12  # m: how far from the truss the ways back keep the approach's own pace
 SKIP_RADIUS = 0.03  # m: a fruit seen this near where an attempt failed is that fruit
+#: fruits of one look passed over for a fit too poor to go for (`min_confidence`) before the next
+#: is taken: a fruit half hidden by the arm that holds the truss does not end the truss
+MAX_WEAK_FITS = 4
 
 
 @dataclass
@@ -144,6 +147,7 @@ class TrussHarvester(Harvester):
         res = TrussHarvest(truss_id=truss_id, order=order)
         t_start = time.monotonic()
         self._ahead: LookAhead | None = None  # the next fruit's look, taken on the way to the bin
+        self._why_none: str | None = None  # why the last look found no fruit to pick
         self._region: np.ndarray | None = None  # m, the truss the tomato arm must not hide for it
         failed: list[np.ndarray] = []  # m: where fruits were tried and failed (the first's tries too)
         while True:  # the first fruit: tried again from home, with a fresh look, when a try fails
@@ -201,6 +205,8 @@ class TrussHarvester(Harvester):
                 nxt = self._perceive_next(att, peduncle, hold_point, order, tool, skip, memory, ahead)
                 if nxt is None:
                     res.seen_last = dict(att.phases.get("fruits_seen", {}))
+                    if self._why_none:  # what the look found instead, for the record
+                        end = ("done", f"no fruit left to pick ({self._why_none})")
                     break  # nothing left to pick: this look is not an attempt
                 res.fruits.append(att)
                 self._check_interrupt("PERCEIVE")
@@ -280,18 +286,31 @@ class TrussHarvester(Harvester):
         the truss's fruits as earlier looks saw them (one hidden now is still a candidate);
         `ahead`: the look taken on the way to the bin, if one was."""
         t0 = self._enter("PERCEIVE", att)
+        self._why_none = None
         deadline = time.monotonic() + self.cfg.timeouts["PERCEIVE"]
         frame, mask, ripeness = self._look(att, deadline, ahead)
         localizer = self.localizer_factory(frame.intrinsics, frame.cam_to_robot)
         pick = tuple(self.cfg.pick) if ripeness is not None else None
-        result = self._bounded(lambda: localizer.locate_on(frame.depth_mm, mask, peduncle, hold_point, ripeness,
-                                                           pick, order=order, tool=tool, skip=skip,
-                                                           skip_radius=SKIP_RADIUS, remembered=memory), deadline)
+        weak: list[np.ndarray] = []  # m: fruits this look sees too poorly to go for; the next best is taken
+        while True:
+            result = self._bounded(lambda: localizer.locate_on(
+                frame.depth_mm, mask, peduncle, hold_point, ripeness, pick, order=order, tool=tool,
+                skip=list(skip) + weak, skip_radius=SKIP_RADIUS, remembered=memory), deadline)
+            if isinstance(result, NoTarget) or result.confidence >= self.cfg.min_confidence \
+                    or len(weak) >= MAX_WEAK_FITS:
+                break
+            weak.append(np.asarray(result.tomato_center, float))
+        if weak:
+            att.phases["weak_fits_passed"] = len(weak)
         seen = result.seen if isinstance(result, NoTarget) else result.details.get("seen", {})
         if seen:
             att.phases["fruits_seen"] = dict(seen)
         self._leave("PERCEIVE", t0, att)
         if isinstance(result, NoTarget) or result.confidence < self.cfg.min_confidence:
+            self._why_none = result.reason if isinstance(result, NoTarget) else \
+                f"confidence {result.confidence:.2f} below {self.cfg.min_confidence:.2f}"
+            if weak:
+                self._why_none += f"; {len(weak)} seen with confidence below {self.cfg.min_confidence:.2f}"
             return None
         att.target = {"tomato_center": result.tomato_center.tolist(), "tomato_radius": result.tomato_radius,
                       "branch_point": result.branch_point.tolist(), "confidence": result.confidence,

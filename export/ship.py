@@ -21,7 +21,8 @@ from sim.policies import save_actor
 
 def _metrics_summary(res: dict) -> dict:
     keep = ("episodes", "success_rate", "collision_rate", "timeout_rate", "final_error_mm", "theta_deg", "d_mm",
-            "orientation_ok_fraction", "steps", "wall_s", "seeds", "target_noise_mm")
+            "orientation_ok_fraction", "steps", "wall_s", "seeds", "target_noise_mm", "setup_ms_per_episode",
+            "routes")
     return {k: res[k] for k in keep if k in res}
 
 
@@ -102,9 +103,13 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
             recorded.append(obs.copy())
         return torch_pol(obs)
 
+    # scored as the service runs it: a policy trained on the routed goal hint follows the route
+    route = bool(train_args.get("route"))
+    data["route"] = route
     metrics = {}
     for n in noises_mm:
-        res = evaluate(recording, seeds, layout=layout, target_noise=n / 1000.0, progress=True, tier=tier)
+        res = evaluate(recording, seeds, layout=layout, target_noise=n / 1000.0, progress=True, tier=tier,
+                       route=route)
         metrics[f"target_noise_{n:g}mm"] = _metrics_summary(res)
     card = {"name": name, "arch": arch, "preset": preset, "layout": layout, "trained": trained, "data": data,
             "metrics": metrics, "sha256": sha256_file(pt), "written": time.strftime("%Y-%m-%d %H:%M:%S")}
@@ -121,7 +126,8 @@ def ship_policy(run_dir: Path, checkpoint: str = "best.zip", out_dir: Path = MOD
     ort_pol = OnnxPolicy(onnx_path)
     onnx_metrics = {}
     for n in noises_mm[:1]:  # the ONNX file against its torch original at 0 mm
-        res = evaluate(ort_pol, seeds, layout=layout, target_noise=n / 1000.0, progress=True, tier=tier)
+        res = evaluate(ort_pol, seeds, layout=layout, target_noise=n / 1000.0, progress=True, tier=tier,
+                       route=route)
         onnx_metrics[f"target_noise_{n:g}mm"] = _metrics_summary(res)
     full = json.loads(onnx_path.with_suffix(".json").read_text())
     full["onnx_metrics"] = onnx_metrics

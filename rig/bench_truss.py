@@ -48,6 +48,11 @@ def state_medians(attempts: list[dict]) -> dict:
 #: s: the arms stay home this long before the rig moves to the next plant (a truss's first fruit
 #: that fails is tried again from home: the arms set out again within a look, 1-3 s here)
 HOME_DWELL_S = 6.0
+#: s: the service's pause between trusses, longer than the dwell: the platform moves on to the
+#: next truss while the arms rest, as in the greenhouse (one truss a stand). A shorter pause let
+#: the service start on a neighbouring plant's truss where the one in front was bare, an attempt
+#: the rig's static neighbours always stop.
+BETWEEN_TRUSSES_S = HOME_DWELL_S + 1.0
 
 
 def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | None, tier: str = "greenhouse",
@@ -62,7 +67,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
 
     t0 = time.monotonic()
     sr = ServiceRig(out_dir, (seeds[0], len(seeds)), policy, segmenter, scene_timeout=scene_timeout,
-                    stabilize=stabilize, max_identical_failures=0,
+                    stabilize=stabilize, max_identical_failures=0, idle_s=BETWEEN_TRUSSES_S,
                     rig_args=("--tier", tier, "--truss", "--idle-timeout", "25", "--home-dwell",
                               str(HOME_DWELL_S)),
                     harvest={"mode": "truss", "truss_order": order, "look_ahead": look_ahead, "route": route,

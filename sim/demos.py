@@ -29,7 +29,8 @@ def training_env(args: TrainArgs, robust: bool) -> DualArmHarvestEnv:
     lo, hi = training_seed_range(args)
     scenes = load_or_sample(list(range(lo, hi)), tier=args.tier, progress=True) if args.scene_pool else None
     cfg = EnvConfig(layout=args.layout, tier=args.tier, seed_range=(lo, hi),
-                    robust=RobustConfig.training() if robust else RobustConfig(), residual=args.residual)
+                    robust=RobustConfig.training() if robust else RobustConfig(), residual=args.residual,
+                    route=args.route)
     return DualArmHarvestEnv(cfg, scenes=scenes)
 
 

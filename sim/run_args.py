@@ -28,6 +28,11 @@ RECIPES: dict[str, dict] = {
     "residual": {"net": "cpu", "steps": 60_000, "eval_every": 5_000, "layout": "obstacle", "tier": "greenhouse",
                  "scene_pool": 300, "demo_source": "goal", "residual": 0.5, "dagger_rounds": 0, "bc_replay": True,
                  "bc_filter": True, "bc_alpha": 0.5, "ent_fixed": 0.005, "actor_lr": 1e-4},
+    #: the shipped recipe with the goal hint routed round the plant (`controller.route`): the
+    #: teacher, the demonstrations and the observation's gap follow the route's waypoints
+    "routed": {"net": "cpu", "steps": 30_000, "eval_every": 5_000, "dagger_rounds": 4, "actor_lr": 3e-5,
+               "ent_fixed": 0.005, "bc_replay": True, "layout": "goal", "tier": "greenhouse", "scene_pool": 300,
+               "demo_source": "goal", "route": True},
 }
 ARCHS = ("decoupled", "mlp")
 
@@ -83,6 +88,8 @@ class TrainArgs:
     ent_fixed: float | None = option(None, "fixed entropy coefficient (default: auto-tuned from --ent-init)", min=0.0)
     dagger_rounds: int = option(0, "DAgger rounds after behaviour cloning (0: none)", min=0)
     dagger_episodes: int = option(100, "learner episodes per DAgger round", min=1)
+    route: bool = option(False, "the goal hint goes round the plant the look's depth cloud shows "
+                         "(controller.route), in training and validation alike (needs --layout goal or obstacle)")
 
     @property
     def run_name(self) -> str:

@@ -51,7 +51,8 @@ class TrainMonitor(BaseCallback):
         from sim.scenebank import load_or_sample
 
         scenes = load_or_sample(self.val_seeds, tier=args.tier, progress=True) if args.tier != "simple" else None
-        self.eval_env = DualArmHarvestEnv(EnvConfig(layout=args.layout, tier=args.tier, residual=args.residual),
+        self.eval_env = DualArmHarvestEnv(EnvConfig(layout=args.layout, tier=args.tier, residual=args.residual,
+                                                    route=args.route),
                                           scenes=scenes)
         self.state_path = run_dir / "state.json"
         self.state = json.loads(self.state_path.read_text()) if self.state_path.exists() else {"best": -1.0, "wall_s": 0.0}
@@ -183,6 +184,8 @@ def train(args: TrainArgs) -> Path:
         raise ValueError(f"unknown architecture {args.arch!r}; expected decoupled or mlp")
     if args.demo_source == "goal" and args.layout not in ("goal", "obstacle"):
         raise ValueError("--demo-source goal needs --layout goal or obstacle (only they carry the goal hint)")
+    if args.route and args.layout not in ("goal", "obstacle"):
+        raise ValueError("--route routes the goal hint: it needs --layout goal or obstacle")
     if args.residual and args.demo_source != "goal":
         raise ValueError("--residual corrects the goal hint: it needs --demo-source goal")
     th.set_num_threads(args.threads)

@@ -77,8 +77,10 @@ def leaflet_mesh(half_length: float, half_width: float, camber: float, n: int = 
 
 
 MAX_LINKS = 120  # parts per compound body (PyBullet allows 127 links)
-#: the parts of the target truss the tomato tool may touch in truss mode (`tool_touches_truss`)
-TRUSS_FRUIT_PARTS = ("truss.fruit", "plant.truss.pedicel")
+#: the parts of the target truss either tool may touch in truss mode (`tool_touches_truss`):
+#: its fruits (the scene's target is "tomato"), their pedicels and the peduncle ("branch")
+TRUSS_PARTS = ("truss.fruit", "plant.truss.pedicel")
+TRUSS_BODIES = ("tomato", "branch")
 ARM_GROUP, STATIC_GROUP = 1, 2  # collision filter groups: the arms (PyBullet's default) and a plant's parts
 
 
@@ -99,9 +101,11 @@ class HarvestWorld:
         self._peduncle_links: dict[int, list[int]] = {}  # compound bodies: links that are a peduncle
         self._scene_bodies: list[str] = []
         self._kinds: dict[str, str] = {}
-        #: the tomato arm's tool may touch every fruit of the truss and its pedicel (which ends on
-        #: the fruit), not only the target (a whole truss is harvested: each fruit is a target in
-        #: turn; the rig's `--truss` mode)
+        #: either arm's tool may touch every part of the target truss, not only its own target (a
+        #: whole truss is harvested: each fruit is a target in turn, and the controller, not the
+        #: scene, chooses fruit by fruit which arm picks and which holds; what the jaws do to the
+        #: truss is `sim.truss`'s to simulate: a fruit knocked off counts as dropped; the rig's
+        #: `--truss` mode)
         self.tool_touches_truss = False
         self._arm_joint_ids = list(range(6))
         self._build_robot()
@@ -361,7 +365,8 @@ class HarvestWorld:
 
         Pairs: arm–arm, arm–plant, arm–base plate, arm–ground, and arm–tomato / arm–branch.
         The tool of the scene's tomato arm may touch the tomato and the tool of its branch arm
-        the branch (a gripper at its own target); any other touch of those counts.
+        the branch (a gripper at its own target); any other touch of those counts, except in truss
+        mode (`tool_touches_truss`), where either tool may touch any part of the target truss.
         """
         if q12 is not None:
             self.set_joints(q12)
@@ -390,7 +395,7 @@ class HarvestWorld:
                     continue  # the arm's base column stands on the plate
                 if own.get(a) == b:
                     continue
-                if self.tool_touches_truss and own.get(a) == "tomato" and b.startswith(TRUSS_FRUIT_PARTS):
+                if self.tool_touches_truss and a.endswith(".tool") and (b in TRUSS_BODIES or b.startswith(TRUSS_PARTS)):
                     continue
                 kind = "arm-arm" if okind == "arm" else f"arm-{okind}"
                 key = (a, b)

@@ -125,6 +125,8 @@ def test_delayed_replies_end_cleanly(rig, store, scenes):
 def test_protective_stop(rig, store, scenes):
     att, probe = harvest_with(rig, store, scenes[3], "pstop", lambda: rig.emu.right.inject("protective_stop"))
     assert att.failure_state == "APPROACH" and att.failure_cause == "HALT_PROTECTIVE_STOP", att
+    # the record keeps what the arm's controller said of the stop, in its own words
+    assert "injected" in att.phases["arm_faults"]["right"], att.phases.get("arm_faults")
     assert probe.result["stop_s"] <= 0.6
     # recovery: after its pause it cleared the stop, made a fresh handshake and backed out home
     assert np.abs(rig.emu.shared.q - DEFAULT_MODEL.home_dual()).max() < np.radians(1.0)

@@ -43,10 +43,22 @@ def test_the_sweep_measures_the_gap_between_the_links_and_the_points():
     tcp = KIN.tcp("left", q)[:3, 3]
     points = tcp + rng.normal(0.0, 0.12, (40, 3))
     sweep = ArmSweep(KIN, "left")
-    assert sweep.clearance(q[None], points) == pytest.approx(brute_clearance(q, points), abs=1e-9)
-    assert sweep.clearance(q[None], np.zeros((0, 3))) == math.inf
-    assert sweep.clearance(q[None], np.array([[5.0, 5.0, 5.0]])) == math.inf  # nothing near: not measured
+    fixed = sweep.fixed_gap(q[None])
+    assert sweep.clearance(q[None], points) == pytest.approx(min(fixed, brute_clearance(q, points)), abs=1e-9)
+    assert sweep.clearance(q[None], np.zeros((0, 3))) == fixed  # no points: the plate and floor still count
+    assert sweep.clearance(q[None], np.array([[5.0, 5.0, 5.0]])) == fixed  # nothing near: not measured
     assert sweep.clearance(q[None], tcp[None] - 0.05 * KIN.tcp("left", q)[:3, 2]) < 0  # inside the tool
+
+
+def test_the_sweep_keeps_off_the_plate_the_camera_never_shows():
+    """The base plate is in no look's cloud (it is the robot's own); the route knows it from the
+    robot model: about 6 cm below the links at home, and an arm folded down onto it is blocked."""
+    sweep = ArmSweep(KIN, "right")
+    assert 0.03 < sweep.fixed_gap(HOME[6:][None]) < 0.10
+    down = HOME[6:].copy()
+    down[1] = 0.0  # the shoulder folded flat: the upper arm lies on the plate
+    assert sweep.fixed_gap(down[None]) < 0.0
+    assert sweep.clearance(down[None], np.zeros((0, 3))) < 0.0
 
 
 def test_a_joint_line_never_steps_more_than_its_resolution():

@@ -264,3 +264,24 @@ def test_a_run_trains_on_a_pool_of_its_tier(tmp_path):
         assert env.scene.tier == "greenhouse"
     assert seen <= {0, 1}
     env.close()
+
+
+def test_the_routed_recipe_trains_on_the_routed_goal_hint(tmp_path):
+    """`--preset routed`: the training environment's goal hint goes round the plant (it reads the
+    look's cloud), the command on the card says so, and a layout without the goal hint is refused."""
+    import dataclasses
+
+    from sim.demos import training_env
+    from sim.run_args import TrainArgs, train_command
+    from sim.train import train
+
+    args = TrainArgs.from_preset("routed", tier="simple", scene_pool=0)
+    env = training_env(args, robust=False)
+    try:
+        assert env.cfg.route and env.obs_builder.uses_obstacles
+    finally:
+        env.close()
+    assert "--preset routed" in train_command(dataclasses.asdict(args))
+    assert "--route" in train_command(dataclasses.asdict(TrainArgs.from_preset("shipped", route=True)))
+    with pytest.raises(ValueError, match="--route"):
+        train(TrainArgs.from_preset("routed", layout="relative", demo_source="hint", runs=str(tmp_path)))

@@ -399,3 +399,46 @@ def test_a_later_fruit_is_left_only_after_its_last_try():
     left = tried_out([a, b, a_swung], 2)
     assert len(left) == 2 and all(np.linalg.norm(p - a) < 0.03 for p in left)
     assert len(tried_out([a, b], 1)) == 2
+
+
+def test_a_fruit_seen_too_poorly_is_passed_over_for_the_next_not_the_end_of_the_truss():
+    """A fruit of the held truss half hidden by the holding arm fits too poorly to go for
+    (`min_confidence`): the same look's next fruit is taken; only when none fits well enough does
+    the truss end, and the record says why."""
+    from types import SimpleNamespace
+
+    from controller.harvester import Attempt, HarvestConfig
+    from controller.truss_harvest import TrussHarvester
+
+    poor, good = np.array([0.6, 0.0, 0.45]), np.array([0.6, 0.05, 0.35])
+    calls = []
+
+    def localizer_factory(intrinsics, cam_to_robot):
+        def locate_on(depth, mask, peduncle, grasp, ripeness, pick, order, tool, skip, skip_radius, remembered):
+            calls.append([np.asarray(p) for p in skip])
+            left = [c for c in fruits if all(np.linalg.norm(c[0] - p) > skip_radius for p in skip)]
+            if not left:
+                return NoTarget("no fruit to pick hangs from the held truss")
+            centre, conf = max(left, key=lambda c: c[0][2])  # top-down
+            return Target(centre, 0.03, np.asarray(grasp), np.zeros(3), conf, details={"seen": {"ripe": len(left)}})
+        return SimpleNamespace(locate_on=locate_on)
+
+    h = TrussHarvester.__new__(TrussHarvester)
+    h.cfg, h.localizer_factory, h._why_none = HarvestConfig(), localizer_factory, None
+    h._enter = lambda state, att: 0.0
+    h._leave = lambda state, t0, att: None
+    h._bounded = lambda fn, deadline: fn()
+    h._remember_look = lambda frame: None
+    frame = SimpleNamespace(intrinsics=None, cam_to_robot=np.eye(4), depth_mm=None, stamp=0.0)
+    h._look = lambda att, deadline, ahead: (frame, None, np.zeros((1, 1)))
+
+    fruits = [(poor, 0.1), (good, 0.8)]
+    att = Attempt(scene_id="t/2")
+    nxt = h._perceive_next(att, np.zeros((0, 3)), np.array([0.6, 0.0, 0.5]), "top-down", np.zeros(3))
+    assert nxt is not None and np.allclose(nxt.tomato_center, good)
+    assert att.phases["weak_fits_passed"] == 1 and len(calls) == 2
+
+    fruits = [(poor, 0.1)]
+    att = Attempt(scene_id="t/3")
+    assert h._perceive_next(att, np.zeros((0, 3)), np.array([0.6, 0.0, 0.5]), "top-down", np.zeros(3)) is None
+    assert "1 seen with confidence below" in h._why_none, h._why_none

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -53,6 +55,27 @@ def test_gripper_at_its_own_target_is_not_a_collision(world, sampler):
     assert world.collisions(q) == []
     raw = world.collisions(q, allow_tool_targets=False)
     assert any(c.b == "tomato" and c.a == f"{scene.tomato_arm}.tool" for c in raw)
+
+
+def test_truss_mode_lets_either_tool_touch_the_truss(world, sampler):
+    """The controller, not the scene, chooses which arm picks: in truss mode a gripper at the
+    truss is no collision whichever arm the scene's sampler gave the tomato."""
+    scene = sampler.sample(13)
+    q = np.array(scene.goal_q)
+    swapped = dataclasses.replace(scene, tomato_arm=scene.branch_arm)
+    world.load_scene(swapped)
+    try:
+        pairs = {(c.a, c.b) for c in world.collisions(q)}
+        assert (f"{scene.tomato_arm}.tool", "tomato") in pairs  # the scene's roles: someone else's target
+        world.tool_touches_truss = True
+        assert world.collisions(q) == []
+        # the truss's parts only: the tool still may not touch the plate or the other arm
+        down = DEFAULT_MODEL.home_dual().copy()
+        down[7] = np.radians(0)
+        assert any(c.kind in ("arm-base", "arm-ground") for c in world.collisions(down))
+    finally:
+        world.tool_touches_truss = False
+        world.load_scene(scene)
 
 
 def test_bad_joint_vector_is_refused(world):
