@@ -211,8 +211,9 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
         "truss_order": Key(str, "top-down", "truss mode: the order of the picks (top-down: the highest fruit first; "
                            "nearest: the one nearest the tomato gripper)", one_of("top-down", "nearest")),
         "truss_max_fruits": Key(int, 8, "truss mode: the most fruits one truss may give", rng(1, 30)),
-        "truss_first_tries": Key(int, 2, "truss mode: tries at a truss's first fruit (a failed try backs both arms "
-                                 "out home, and the next starts from a fresh look)", rng(1, 5)),
+        "truss_first_tries": Key(int, 3, "truss mode: tries at a truss's first fruit (a failed try backs both arms "
+                                 "out home, and the next starts from a fresh look, on another fruit where the truss "
+                                 "has one)", rng(1, 5)),
         "truss_fruit_tries": Key(int, 2, "truss mode: tries at each later fruit (a failed try backs the tomato arm "
                                  "out alone to the bin; the fruit is left after the last)", rng(1, 5)),
         "truss_max_failures": Key(int, 3, "truss mode: failed tries at later fruits (the tomato arm backing out "

@@ -82,7 +82,7 @@ class HarvestConfig:
     truss_order: str = "top-down"
     truss_max_fruits: int = 8
     truss_max_failures: int = 3
-    truss_first_tries: int = 2
+    truss_first_tries: int = 3
     truss_fruit_tries: int = 2
     return_speed: float = math.radians(90)
     #: truss mode: take the next fruit's look on the way to the bin (controller/lookahead.py)
