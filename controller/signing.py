@@ -27,7 +27,7 @@ PUBLIC_PREFIX = "ed25519:"
 PRIVATE_PREFIX = "ed25519-private:"
 #: the development key the shipped models are signed with (its private half is not in the
 #: repository); a site replaces it in its config with its own key and re-signs what it trusts
-DEVELOPMENT_KEY = "ed25519:0oAu+UpFOa81fuy2T5mhcC8cgIP8GJLRb/CTLxV/TF0="
+DEVELOPMENT_KEY = "ed25519:eRaUCgs2SGKJQ8Y1Rfg0orBUAY+VyNKa8q5GW/e4XOc="
 
 
 def signing_key_path() -> Path:
