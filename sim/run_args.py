@@ -15,10 +15,11 @@ from sim.scene import TIERS
 RECIPES: dict[str, dict] = {
     "cpu": {"net": "cpu"},
     "paper": {"net": "paper"},
-    "shipped": {"net": "cpu", "steps": 30_000, "eval_every": 5_000, "dagger_rounds": 4, "actor_lr": 3e-5,
-                "ent_fixed": 0.005, "bc_replay": True, "layout": "goal", "tier": "greenhouse", "scene_pool": 300,
-                "demo_source": "goal"},
-    #: the shipped recipe on the `obstacle` observation, with the Q-filtered BC term (the critic may
+    #: the goal hint's demonstrations and DAgger labels, SAC+BC on greenhouse scenes (the v11 policies)
+    "goal": {"net": "cpu", "steps": 30_000, "eval_every": 5_000, "dagger_rounds": 4, "actor_lr": 3e-5,
+             "ent_fixed": 0.005, "bc_replay": True, "layout": "goal", "tier": "greenhouse", "scene_pool": 300,
+             "demo_source": "goal"},
+    #: the `goal` recipe on the `obstacle` observation, with the Q-filtered BC term (the critic may
     #: overrule the teacher) and a heavier SAC term
     "obstacle": {"net": "cpu", "steps": 60_000, "eval_every": 10_000, "dagger_rounds": 4, "actor_lr": 3e-5,
                  "ent_fixed": 0.005, "bc_replay": True, "layout": "obstacle", "tier": "greenhouse",
@@ -28,12 +29,11 @@ RECIPES: dict[str, dict] = {
     "residual": {"net": "cpu", "steps": 60_000, "eval_every": 5_000, "layout": "obstacle", "tier": "greenhouse",
                  "scene_pool": 300, "demo_source": "goal", "residual": 0.5, "dagger_rounds": 0, "bc_replay": True,
                  "bc_filter": True, "bc_alpha": 0.5, "ent_fixed": 0.005, "actor_lr": 1e-4},
-    #: the shipped recipe with the goal hint routed round the plant (`controller.route`): the
-    #: teacher, the demonstrations and the observation's gap follow the route's waypoints
-    "routed": {"net": "cpu", "steps": 30_000, "eval_every": 5_000, "dagger_rounds": 4, "actor_lr": 3e-5,
-               "ent_fixed": 0.005, "bc_replay": True, "layout": "goal", "tier": "greenhouse", "scene_pool": 300,
-               "demo_source": "goal", "route": True},
 }
+#: the `goal` recipe with the goal hint routed round the plant (`controller.route`): the teacher,
+#: the demonstrations and the observation's gap follow the route's waypoints (the v15 policies)
+RECIPES["routed"] = {**RECIPES["goal"], "route": True}
+RECIPES["shipped"] = RECIPES["routed"]  # the recipe of the policies in models/
 ARCHS = ("decoupled", "mlp")
 
 

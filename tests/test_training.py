@@ -282,6 +282,6 @@ def test_the_routed_recipe_trains_on_the_routed_goal_hint(tmp_path):
     finally:
         env.close()
     assert "--preset routed" in train_command(dataclasses.asdict(args))
-    assert "--route" in train_command(dataclasses.asdict(TrainArgs.from_preset("shipped", route=True)))
+    assert "--route" in train_command(dataclasses.asdict(TrainArgs.from_preset("goal", route=True)))
     with pytest.raises(ValueError, match="--route"):
         train(TrainArgs.from_preset("routed", layout="relative", demo_source="hint", runs=str(tmp_path)))
