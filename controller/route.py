@@ -106,7 +106,17 @@ class ArmSweep:
         """The smallest gap (m) between the moving capsules at any of `qs` (n, 6) and what the robot
         stands on, which no camera look shows: the base plate (`plate_half_extents`, its top at
         z = 0) and the floor (`ground_z`)."""
-        pts, radii = self.axis_points(qs)
+        return self._fixed_gap(*self.place(qs))
+
+    def clearance(self, qs: np.ndarray, points: np.ndarray) -> float:
+        """The smallest gap (m) between the moving capsules at any of `qs` (n, 6) and `points` (N, 3),
+        or the plate and floor (`fixed_gap`) where they are nearer."""
+        a, b = self.place(qs)
+        return min(self._fixed_gap(a, b), self._cloud_gap(a, b, points))
+
+    def _fixed_gap(self, a: np.ndarray, b: np.ndarray) -> float:
+        """`fixed_gap` of the capsules with ends `a`, `b` (n, C, 3)."""
+        pts, radii = self._along(a, b, 0.02)
         m = self.kin.model
         he = np.asarray(m.plate_half_extents, float)
         out = np.maximum(np.abs(pts - np.array([0.0, 0.0, -he[2]])) - he, 0.0)
@@ -114,17 +124,11 @@ class ArmSweep:
         ground = pts[..., 2] - m.ground_z - radii
         return float(min(plate.min(), ground.min()))
 
-    def clearance(self, qs: np.ndarray, points: np.ndarray) -> float:
-        """The smallest gap (m) between the moving capsules at any of `qs` (n, 6) and `points` (N, 3),
-        or the plate and floor (`fixed_gap`) where they are nearer."""
-        fixed = self.fixed_gap(qs)
-        return min(fixed, self._cloud_gap(qs, points))
-
-    def _cloud_gap(self, qs: np.ndarray, points: np.ndarray) -> float:
-        """`clearance` to the points alone; +inf with no points near."""
+    def _cloud_gap(self, a: np.ndarray, b: np.ndarray, points: np.ndarray) -> float:
+        """`clearance` of the capsules with ends `a`, `b` (n, C, 3) to the points alone; +inf with
+        no points near."""
         if len(points) == 0:
             return math.inf
-        a, b = self.place(qs)
         a, b = a.reshape(-1, 3), b.reshape(-1, 3)
         r = np.tile(self.radius[self.moving], len(a) // self.moving.sum())
         lo = np.minimum(a, b).min(axis=0) - r.max() - 0.05
@@ -141,7 +145,10 @@ class ArmSweep:
     def axis_points(self, qs: np.ndarray, spacing: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
         """Points along the moving capsules' axes, at most `spacing` m apart, for joints `qs` (n, 6):
         (n, P, 3) robot frame, and each point's capsule radius (P,)."""
-        a, b = self.place(qs)
+        return self._along(*self.place(qs), spacing)
+
+    def _along(self, a: np.ndarray, b: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+        """`axis_points` of the capsules with ends `a`, `b` (n, C, 3)."""
         length = np.linalg.norm(self.b_local[self.moving, :3] - self.a_local[self.moving, :3], axis=1)
         pts, radii = [], []
         for c, r in enumerate(self.radius[self.moving]):

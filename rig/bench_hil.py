@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -208,12 +209,10 @@ def loop_stats(rows: list[dict]) -> dict:
     s = summarise_hil([{**r, "success": r["outcome"] == "success"} for r in rows], 0.0)
     loop = s["loop"]
     loop["missed_fraction"] = loop["missed_cycles"] / loop["cycles"] if loop["cycles"] else None
-    faults: dict[str, int] = {}
-    for r in rows:
-        for arm, why in (r.get("phases") or {}).get("arm_faults", {}).items():
-            faults[f"{arm}: {why}"] = faults.get(f"{arm}: {why}", 0) + 1
+    faults = Counter(f"{arm}: {why}" for r in rows
+                     for arm, why in (r.get("phases") or {}).get("arm_faults", {}).items())
     return {"attempts": len(rows), "attempt_failures_by_cause": s["failures_by_cause"],
-            "arm_faults": dict(sorted(faults.items(), key=lambda kv: -kv[1])), "loop": loop}
+            "arm_faults": dict(faults.most_common()), "loop": loop}
 
 
 def run_hil_condition(workdir: Path, seeds: list[int], policy: Path, segmenter: Path | None, load: int,
