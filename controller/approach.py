@@ -2,7 +2,10 @@
 
 Phases, in order (`Phase`):
 - POLICY: the learned policy's joint deltas, until the *commanded* pose puts both TCPs within
-  `stop_radius` of their targets (the training environment's own termination);
+  `stop_radius` of their targets (the training environment's own termination). Up to
+  `policy_steps` policy steps a cycle, each one the trained step from the joints the last one
+  commanded (the path is the one the policy takes at one a cycle, walked faster); a further step
+  is taken only while the deltas' integrator stays within `max_lead` of the smoother's output;
 - CLOSE_IN: the IK-hint expert brings the tomato TCP within `close_in_radius` and the branch TCP
   within `branch_close_in_radius` (at most `close_in_cycles` cycles): the policy stops at 2 cm,
   which leaves no margin for perception error;
@@ -16,6 +19,7 @@ m, times s. The controller does no I/O: `Harvester` reads the arms, calls `updat
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import time
@@ -24,11 +28,13 @@ from typing import Callable
 
 import numpy as np
 
+from controller.config import default
 from controller.drivers import ArmState
 from controller.expert import close_in_action
 from controller.loop import PhaseTimer
 from controller.observation import ObservationBuilder
 from controller.obstacles import ObstacleCloud
+from controller.robot_model import DEFAULT_MODEL
 from controller.safety import Inputs, SafetyGuard, SafetyLimits, Status
 from controller.smoothing import Smoother
 from controller.task import DEFAULT_TASK, other_arm
@@ -54,6 +60,16 @@ class ApproachLimits:
     branch_close_in_radius: float = 0.005
     close_in_cycles: int = 30
     arrive_tol: float = math.radians(0.3)
+    #: the most policy steps a cycle (config `harvest.policy_steps_per_cycle`): the guard's
+    #: per-cycle bound and the smoother's speed grow with it, at most the arms' rated speed
+    policy_steps: int = default("harvest.policy_steps_per_cycle")
+    #: rad: a further policy step in a cycle only while the integrator leads the smoother's output
+    #: by no more than this less one step (so the commanded and sent joints stay close)
+    max_lead: float = math.radians(5)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.policy_steps, int) or self.policy_steps < 1:
+            raise ValueError(f"policy_steps must be a whole number ≥ 1, got {self.policy_steps!r}")
 
 
 @dataclass
@@ -72,6 +88,20 @@ class Reading:
         return cls(q=np.concatenate([left.q, right.q]), age=max(left.age, right.age),
                    estop=left.estop or right.estop, protective_stop=left.protective_stop or right.protective_stop,
                    link_ok=left.link_ok and right.link_ok)
+
+
+#: the arms' rated joint acceleration (rad/s², jaka.md: 720 deg/s²)
+RATED_ACCELERATION = math.radians(720)
+
+
+def approach_smoothing(policy_steps: int) -> dict[str, float]:
+    """The approach smoother's limits for `policy_steps` policy steps a cycle: the default
+    smoother's velocity (45 deg/s) and acceleration (300 deg/s²) times the steps, at most the arms'
+    ratings (180 deg/s, 720 deg/s²), and its jerk (6000 deg/s³) times their square, so that it
+    follows the deltas' integrator as closely at n times the pace (rad/s, rad/s², rad/s³)."""
+    n = max(1, int(policy_steps))
+    return {"v_max": min(math.radians(45) * n, DEFAULT_MODEL.arm.max_joint_speed),
+            "a_max": min(math.radians(300) * n, RATED_ACCELERATION), "j_max": math.radians(6000) * n * n}
 
 
 class ApproachController:
@@ -103,9 +133,14 @@ class ApproachController:
             obstacles = obstacles.without_targets(self.tomato_center, self.branch_point)
         builder.prepare(self.tomato_center, self.branch_point, tomato_arm, tick,  # slow IK now, not in a cycle
                         obstacles=obstacles, q12=q0)
-        self.guard = SafetyGuard(safety)
+        n = limits.policy_steps
+        # n policy steps a cycle: the guard bounds the cycle's sum, and allows the arms n times the
+        # following lag of one step's pace (the smoothers' lag grows with the pace); the smoother
+        # keeps up with it
+        self.guard = SafetyGuard(dataclasses.replace(safety, step_bound=safety.step_bound * n,
+                                                     max_tracking_error=safety.max_tracking_error * n))
         self.guard.seed(q0)
-        self.smoother = Smoother(q0, period=period)
+        self.smoother = Smoother(q0, period=period, **approach_smoothing(n))
         self.phase = Phase.POLICY
         self.status: Status | None = None  # the halt that ended the approach, if any
         self.close_in_cycles = 0
@@ -124,11 +159,31 @@ class ApproachController:
         if self.phase is Phase.POLICY:
             if obs is None:  # an observation that could not be built: non-finite joints
                 return np.full(12, np.nan)
-            return self.builder.action_to_delta(self.policy(obs), self.tomato_arm)
+            return self._policy_deltas(q_obs, obs)
         if self.phase is Phase.CLOSE_IN:
             a, _ = close_in_action(self.builder, q_obs, self.targets, self._close_in_radii())
             return a * self.builder.task.dq_max
         return np.zeros(12)  # arrived: hold the commanded pose while the arms come to rest
+
+    def _policy_deltas(self, q_obs: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """The cycle's policy steps summed (rad, model order): the first from `obs`, each further
+        one (up to `policy_steps`) from the joints the steps so far command, while the integrator
+        would stay within `max_lead` of the smoother's output and short of `stop_radius`."""
+        lim, dq_max = self.limits, self.builder.task.dq_max
+        total = self._still(self.builder.action_to_delta(self.policy(obs), self.tomato_arm))
+        q = np.asarray(q_obs, float) + total
+        for _ in range(lim.policy_steps - 1):
+            if not np.all(np.isfinite(q)) or \
+                    float(np.abs(q - self.smoother.position).max()) + dq_max > lim.max_lead or \
+                    self._tcp_error(q) <= lim.stop_radius:
+                break
+            try:
+                o = self.builder.build(q, self.tomato_center, self.branch_point, self.tomato_arm)
+            except ValueError:
+                break
+            dq = self._still(self.builder.action_to_delta(self.policy(o), self.tomato_arm))
+            total, q = total + dq, q + dq
+        return total
 
     def _still(self, dq: np.ndarray) -> np.ndarray:
         """`dq` with the held arm's deltas zeroed (nothing moves it)."""
@@ -200,7 +255,7 @@ class ApproachController:
             tracking = self.perception_age is not None
             x = Inputs(q_meas=r.q, dq=dq, state_age=r.age, perception_age=self.perception_age if tracking else 0.0,
                        policy_age=policy_age, estop=r.estop, protective_stop=r.protective_stop, link_ok=r.link_ok,
-                       need_perception=tracking)
+                       need_perception=tracking, q_sent=self.smoother.position)
             q_target, status = self.guard.check(x)
         self.statuses[status.value] = self.statuses.get(status.value, 0) + 1
         with timer.phase("smooth"):

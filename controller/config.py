@@ -17,8 +17,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from controller.robot_model import DEFAULT_MODEL
 from controller.signing import DEVELOPMENT_KEY, SignatureError, parse_public_key
 from controller.task import DEFAULT_TASK
+
+#: deg/s, every joint of the arms (jaka.md; `controller.robot_model`)
+RATED_JOINT_SPEED_DEG_S = math.degrees(DEFAULT_MODEL.arm.max_joint_speed)
 
 
 class ConfigError(ValueError):
@@ -223,6 +227,10 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
         "route": Key(bool, True, "the goal hint checks its way to the pre-grasp against the plant that the look's depth "
                      "cloud shows and goes around it: another approach or a via configuration (controller/route.py; "
                      "policies that read the goal hint)"),
+        "policy_steps_per_cycle": Key(int, 2, "the most policy steps a control cycle of the approach, each the "
+                                      "trained joint step from where the last one left the joints: the policy's "
+                                      "own path, walked faster (at most the arms' 180 deg/s with "
+                                      "safety.max_joint_step_deg and rates.loop_hz)", rng(1, 6)),
         "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin and home "
                                   "(deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
     },
@@ -343,6 +351,10 @@ def _cross_checks(cfg: dict) -> list[str]:
             if end in ends and not ends[end].startswith(f"arms.{a}."):
                 problems.append(f"arms.{a}.{kind}: {end[0]}:{end[1]} is also {ends[end]}")
             ends.setdefault(end, f"arms.{a}.{kind}")
+    steps, step, hz = cfg["harvest"]["policy_steps_per_cycle"], cfg["safety"]["max_joint_step_deg"], cfg["rates"]["loop_hz"]
+    if steps * step * hz > RATED_JOINT_SPEED_DEG_S + 1e-9:
+        problems.append(f"harvest.policy_steps_per_cycle: {steps} steps of {step:g} deg at {hz:g} Hz is "
+                        f"{steps * step * hz:g} deg/s, above the arms' rated {RATED_JOINT_SPEED_DEG_S:g} deg/s")
     return problems
 
 

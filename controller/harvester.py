@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from controller.approach import ApproachController, ApproachLimits, Phase, Reading
+from controller.approach import ApproachController, ApproachLimits, Phase, Reading, approach_smoothing
 from controller.controls import HOME_CAUSE
 from controller.drivers import DriverError, DualArmDriver
 from controller.endeffectors.client import EndEffectorClient, GripperError
@@ -125,6 +125,21 @@ def thinned(points: list[np.ndarray], speed: float, period: float) -> list[np.nd
     steps = [float(np.abs(b - a).max()) for a, b in zip(points, points[1:])]
     stride = max(1, int(speed * period / max(max(steps, default=0.0), 1e-6)))
     return points[::stride] + ([points[-1]] if (len(points) - 1) % stride else [])
+
+
+def paced(points: list[np.ndarray], step: float) -> list[np.ndarray]:
+    """The joint `points` (rad) with points put in between, on the straight joint line, wherever
+    one joint moves more than `step` (rad) from one to the next: walked one a cycle, the way
+    back with a fruit in hand keeps the pace the policy was trained at (one step a cycle), also
+    where the approach took several a cycle."""
+    if not points:
+        return []
+    out = [np.asarray(points[0], float)]
+    for b in points[1:]:
+        a, b = out[-1], np.asarray(b, float)
+        n = int(np.ceil(float(np.abs(b - a).max()) / step - 1e-9)) if step > 0 else 1
+        out += [a + (b - a) * (k / n) for k in range(1, n)] + [b]
+    return out
 
 
 def backout_path(path: list[np.ndarray], q: np.ndarray) -> list[np.ndarray]:
@@ -245,15 +260,16 @@ class Harvester:
             self._gripper(lambda: self.grippers.close_on_object("tomato", timeout=2.0))
             self._gripper(lambda: self.grippers.detach(timeout=self.cfg.timeouts["PICK"]))
             self._leave("PICK", t0, att)
+            back = paced(list(reversed(path)), self.builder.task.dq_max)  # the fruit in hand: one step a cycle
             t0 = self._enter("RETREAT", att)
-            self._follow(list(reversed(path[-self.cfg.retreat_steps:])), "RETREAT")
+            self._follow(back[: self.cfg.retreat_steps], "RETREAT", gentle=True)
             self._check_fruit_in_hand("RETREAT")
             self._leave("RETREAT", t0, att)
             t0 = self._enter("RELEASE", att)
             self._gripper(lambda: self.grippers.open("branch"))
             self._leave("RELEASE", t0, att)
             t0 = self._enter("HOME", att)
-            self._follow(list(reversed(path[:-self.cfg.retreat_steps])), "HOME")
+            self._follow(back[self.cfg.retreat_steps:], "HOME", gentle=True)
             self._gripper(lambda: self.grippers.open("tomato"))  # the fruit goes into the bin at home
             self._leave("HOME", t0, att)
             att.outcome = "success"
@@ -492,6 +508,9 @@ class Harvester:
         if not age <= self.cfg.safety.max_perception_age:
             raise AttemptFailed("APPROACH", f"{Status.HALT_STALE_PERCEPTION.value}: the target is from a frame "
                                             f"{age:.2f} s old")
+        for g in ("tomato",) if held is not None else ("tomato", "branch"):
+            if self.grippers.state(g).state != "OPEN":  # still opening from the last drop or release
+                self._gripper(lambda g=g: self.grippers.open(g))
         q0, _, _ = self._joints()
         ctl = ApproachController(self.policy, self.builder, target.tomato_center, target.branch_point,
                                  att.tomato_arm, q0, self.cfg.approach, self.cfg.safety,
@@ -582,18 +601,19 @@ class Harvester:
             raise AttemptFailed("APPROACH", "timeout")
 
     def _follow(self, points: list[np.ndarray], state_name: str, speed: float | None = None,
-                watch: Callable[[np.ndarray, int], None] | None = None) -> None:
+                watch: Callable[[np.ndarray, int], None] | None = None, gentle: bool = False) -> None:
         """Stream recorded joint points back through the smoother at the loop rate; `speed`
         (rad/s, at most the arms' rating): the smoother's joint speed, and every k-th point so that
-        the path is walked that fast (default: the smoother's own limit, one point a cycle).
+        the path is walked that fast (default: one point a cycle, smoothed as the approach was;
+        `gentle`: as one policy step a cycle was, for `paced` points with a fruit in hand).
         `watch(q, left)`: called each cycle with the measured joints (rad) and the points still to
         send (one a cycle)."""
         if not points:
             return
         q0, _, _ = self._joints()
         period = 1.0 / self.cfg.rate_hz
-        if speed is None:
-            sm = Smoother(q0, period=period)
+        if speed is None:  # the approach's own smoothing: its recorded points, one a cycle
+            sm = Smoother(q0, period=period, **approach_smoothing(1 if gentle else self.cfg.approach.policy_steps))
         else:
             speed = min(speed, DEFAULT_MODEL.arm.max_joint_speed)
             sm = Smoother(q0, period=period, v_max=speed)

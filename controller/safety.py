@@ -76,6 +76,10 @@ class Inputs:
     protective_stop: bool = False
     link_ok: bool = True
     need_perception: bool = True
+    #: (12,) rad, the joints last sent to the arms (the smoother's output); the tracking error is
+    #: measured from them when given (the smoother's planned lag behind the deltas' integrator is
+    #: not the arm failing to follow), else from the integrator
+    q_sent: np.ndarray | None = None
 
 
 class SafetyGuard:
@@ -124,7 +128,8 @@ class SafetyGuard:
         dq = np.asarray(x.dq, dtype=float)
         if dq.shape != (12,) or not np.all(np.isfinite(dq)):
             return self._halt(Status.HALT_INVALID)
-        if np.abs(self.q_cmd - q).max() > lim.max_tracking_error:
+        ref = self.q_cmd if x.q_sent is None else np.asarray(x.q_sent, dtype=float)
+        if np.abs(ref - q).max() > lim.max_tracking_error:
             return self._halt(Status.HALT_TRACKING)
         status = Status.OK
         peak = np.abs(dq).max()

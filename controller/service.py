@@ -302,6 +302,7 @@ def main(argv: list[str] | None = None) -> int:
         except DriverError as exc:
             log.error("hardware not ready: %s", exc)
             return EXIT_NOT_READY
+        from controller.approach import ApproachLimits
         from controller.harvester import HarvestConfig, Harvester
         from controller.perception import Localizer
         from controller.safety import SafetyLimits
@@ -319,7 +320,8 @@ def main(argv: list[str] | None = None) -> int:
                            truss_fruit_tries=cfg["harvest"]["truss_fruit_tries"],
                            return_speed=math.radians(cfg["harvest"]["return_speed_deg_s"]),
                            look_ahead=cfg["harvest"]["look_ahead"], route=cfg["harvest"]["route"],
-                           tracking=TrackingLimits.from_config(cfg["tracking"]))
+                           tracking=TrackingLimits.from_config(cfg["tracking"]),
+                           approach=ApproachLimits(policy_steps=cfg["harvest"]["policy_steps_per_cycle"]))
         wd = Watchdog()
         localizer = noisy_localizer(Localizer, cfg["bench"]["localisation_noise_mm"] / 1000, cfg["bench"]["noise_seed"])
         kind = TrussHarvester if cfg["harvest"]["mode"] == "truss" else Harvester

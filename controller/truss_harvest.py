@@ -37,7 +37,7 @@ import numpy as np
 from controller.controls import HOME_CAUSE
 from controller.drivers import DriverError
 from controller.endeffectors.client import GripperError
-from controller.harvester import Attempt, AttemptFailed, Harvester, backout_path, thinned
+from controller.harvester import Attempt, AttemptFailed, Harvester, backout_path, paced, thinned
 from controller.lookahead import LookAhead
 from controller.perception import NoTarget
 from controller.robot_model import DEFAULT_MODEL
@@ -63,6 +63,9 @@ SKIP_RADIUS = 0.03  # m: a fruit seen this near where an attempt failed is that 
 #: fruits of one look passed over for a fit too poor to go for (`min_confidence`) before the next
 #: is taken: a fruit half hidden by the arm that holds the truss does not end the truss
 MAX_WEAK_FITS = 4
+#: m: at the bin, the fruit drops once the jaws are this much wider than they held it (1.5 cm a
+#: side); the arm moves on from there while they go on opening (each approach starts with them open)
+JAW_CLEARANCE_M = 0.03
 
 
 @dataclass
@@ -373,21 +376,24 @@ class TrussHarvester(Harvester):
         arm = att.tomato_arm
         q, _, _ = self._joints()
         still = _half(q, other_arm(arm))  # the branch arm stays where it holds
-        back = [_joined(_half(p, arm), arm, still) for p in reversed(path)]
+        # the fruit in hand among the truss: one policy step a cycle (`paced`)
+        back = paced([_joined(_half(p, arm), arm, still) for p in reversed(path)], self.builder.task.dq_max)
         t0 = self._enter("RETREAT", att)
-        self._follow(back[: self.cfg.retreat_steps], "RETREAT")
+        self._follow(back[: self.cfg.retreat_steps], "RETREAT", gentle=True)
         self._check_fruit_in_hand("RETREAT")
         self._leave("RETREAT", t0, att)
         t0 = self._enter("BIN", att)
-        self._walk_back(back[self.cfg.retreat_steps:] or back[-1:], "BIN", arm, watch=self._look_watch(arm))
+        self._walk_back(back[self.cfg.retreat_steps:] or back[-1:], "BIN", arm, watch=self._look_watch(arm),
+                        gentle=True)
         td = time.monotonic()
-        self._gripper(lambda: self.grippers.open("tomato"))  # the fruit drops into the bin
+        self._open_clear("tomato")  # the fruit drops into the bin
         self._drop_s = time.monotonic() - td
         self._leave("BIN", t0, att)
 
     def _walk_back(self, points: list[np.ndarray], state_name: str, arm: str,
-                   watch: Callable[[np.ndarray, int], None] | None = None) -> None:
-        """Walk recorded joint `points` back: at the approach's own pace while `arm`'s TCP is within
+                   watch: Callable[[np.ndarray, int], None] | None = None, gentle: bool = False) -> None:
+        """Walk recorded joint `points` back: at the approach's own pace (`gentle`: one policy step a
+        cycle, a fruit in hand) while `arm`'s TCP is within
         `NEAR_PLANT_M` of where it starts (among the leaves around the truss, where a faster walk
         cuts the recorded path's corners and brushes them), then at `cfg.return_speed`; `watch`
         as `Harvester._follow` has it, over the whole way (`left` counts the points still to send
@@ -402,7 +408,8 @@ class TrussHarvester(Harvester):
         fast = points[max(near - 1, 0):]
         speed = min(self.cfg.return_speed, DEFAULT_MODEL.arm.max_joint_speed)
         n_fast = len(thinned(fast, speed, 1.0 / self.cfg.rate_hz))
-        self._follow(points[:near], state_name, watch=watch and (lambda q, left: watch(q, left + n_fast)))
+        self._follow(points[:near], state_name, watch=watch and (lambda q, left: watch(q, left + n_fast)),
+                     gentle=gentle)
         self._follow(fast, state_name, speed=speed, watch=watch)
 
     def _look_watch(self, arm: str) -> Callable[[np.ndarray, int], None] | None:
@@ -422,12 +429,18 @@ class TrussHarvester(Harvester):
                 self._ahead = self._start_look(q)
         return watch
 
+    def _open_clear(self, gripper: str) -> None:
+        """Open `gripper` until what it holds is clear of its jaws (`JAW_CLEARANCE_M` wider than
+        it held it); they go on opening."""
+        held = self.grippers.state(gripper).width
+        self._gripper(lambda: self.grippers.open(gripper, clear=held + JAW_CLEARANCE_M))
+
     def _release_and_home(self, res: TrussHarvest, branch_path: list[np.ndarray]) -> None:
         """The truss is done: RELEASE the peduncle, and the branch arm goes HOME."""
         t0 = time.monotonic()
         self.state = "RELEASE"
         self.on_status("RELEASE")
-        self._gripper(lambda: self.grippers.open("branch"))
+        self._gripper(lambda: self.grippers.open("branch"))  # wide open: the truss's fruits hang about the hold
         q, _, _ = self._joints()
         tomato_arm = res.fruits[-1].tomato_arm  # the first fruit may have taken tries
         branch_arm = other_arm(tomato_arm)

@@ -73,6 +73,9 @@ class BenchOptions:
     return_speed_deg_s: float | None = option(None, "truss: joint speed of the ways back to the bin and home "
                                               "(config harvest.return_speed_deg_s; default the config's)",
                                               min=10.0, max=180.0)
+    policy_steps_per_cycle: int | None = option(None, "truss: the most policy steps a control cycle of the approach "
+                                                "(config harvest.policy_steps_per_cycle; default the config's)",
+                                                min=1, max=6)
     look_ahead: bool = option(True, "truss: take each look afresh at PERCEIVE, not on the way to the bin (config "
                               "harvest.look_ahead)", flag="--no-look-ahead")
     route: bool = option(True, "hil, truss: the goal hint keeps its direct line, blind to the plant (config "
@@ -159,7 +162,7 @@ def _bench_hil(o: BenchOptions) -> int:
             raise CliError(f"--tier: unknown tier {tier!r}: choose from {', '.join(TIERS)}")
         res = bench_truss(seeds(o.seeds or "1000000:20"), out, policy, seg, tier=tier, order=o.order,
                           stabilize=o.stabilize, return_speed_deg_s=o.return_speed_deg_s, look_ahead=o.look_ahead,
-                          route=o.route)
+                          route=o.route, policy_steps_per_cycle=o.policy_steps_per_cycle)
         write_json(res, o.json or str(out / "truss.json"))
         return 0
     if o.what == "hil" and (o.perturb_camera_mm > 0 or o.perception_noise_mm is not None):

@@ -58,10 +58,11 @@ BETWEEN_TRUSSES_S = HOME_DWELL_S + 1.0
 def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | None, tier: str = "greenhouse",
                 order: str = "top-down", stabilize: bool = True, scene_timeout: float = 100.0,
                 progress: bool = True, return_speed_deg_s: float | None = None, look_ahead: bool = True,
-                route: bool = True) -> dict:
+                route: bool = True, policy_steps_per_cycle: int | None = None) -> dict:
     """Harvest the truss of each seed of `tier` through the HIL stack; returns the report.
-    `return_speed_deg_s`, `look_ahead`, `route`: the service's `harvest.return_speed_deg_s` (None:
-    the schema's), `harvest.look_ahead` and `harvest.route`."""
+    `return_speed_deg_s`, `look_ahead`, `route`, `policy_steps_per_cycle`: the service's
+    `harvest.return_speed_deg_s` (None: the schema's), `harvest.look_ahead`, `harvest.route` and
+    `harvest.policy_steps_per_cycle` (None: the schema's)."""
 
     from controller.records import RecordStore, truss_summary
 
@@ -71,7 +72,9 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
                     rig_args=("--tier", tier, "--truss", "--idle-timeout", "25", "--home-dwell",
                               str(HOME_DWELL_S)),
                     harvest={"mode": "truss", "truss_order": order, "look_ahead": look_ahead, "route": route,
-                             **({} if return_speed_deg_s is None else {"return_speed_deg_s": return_speed_deg_s})})
+                             **({} if return_speed_deg_s is None else {"return_speed_deg_s": return_speed_deg_s}),
+                             **({} if policy_steps_per_cycle is None else
+                                {"policy_steps_per_cycle": policy_steps_per_cycle})})
     scenes = run_scenes(sr, len(seeds), "trusses", progress)
     store = RecordStore(sr.db)
     try:
@@ -91,6 +94,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
         "return_speed_deg_s": return_speed_deg_s or defaults()["harvest"]["return_speed_deg_s"],
         "look_ahead": look_ahead,
         "route": route,
+        "policy_steps_per_cycle": policy_steps_per_cycle or defaults()["harvest"]["policy_steps_per_cycle"],
         "policy": str(policy), "segmenter": str(segmenter) if segmenter else "simulator mask",
         "trusses": len(scenes),
         **truss_totals(tallies),

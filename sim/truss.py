@@ -58,6 +58,7 @@ CALYX_STIFFNESS = 0.05  # N·m/rad: the stalk bending at the calyx (E·I/L: E 60
 KNUCKLE_BREAK_RAD = 1.0  # rad: a pedicel bent this far at its knuckle reaches `detach_torque` (assumed)
 SAG_RAD = 0.15  # rad: the most a peduncle joint is bent by the truss's weight from its unloaded rotation
 SLIP_M = 0.01  # m: how far a fruit slides in the tomato gripper's jaws before it is out of them
+SLIP_LOAD = 0.9  # of the friction force: the load at which the fruit slides in the jaws (below it, it sticks)
 TWIST_RAD = 1.4  # rad: the tomato gripper's wrist twist about the approach axis while DETACHING
 PULL_M = 0.03  # m: and its pull back along the approach axis meanwhile
 WAKE_DISTANCE = 0.2  # m: a TCP closer than this to the truss keeps the physics stepping
@@ -389,6 +390,7 @@ class TrussPhysics:
         span = 2 * half
         found: dict[str, float] = {}
         parts: dict[str, set[tuple[int, int]]] = {}  # the bodies and links the rays met, per kind
+        stacked: set[tuple[int, int]] = set()  # stalks met between a pad and a fruit
         for i in range(len(grid)):
             ha, hb = hits[i], hits[i + len(grid)]
             if ha[0] < 0 or hb[0] < 0:
@@ -397,7 +399,13 @@ class TrussPhysics:
             hit_b = (hb[0], hb[1] if hb[0] == self.body else -1)
             ka, kb = self._names.get(hit_a, "other"), self._names.get(hit_b, "other")
             w = max(0.0, span * (1.0 - ha[2] - hb[2]))
-            for kind, hit in ((ka, hit_a), (kb, hit_b)):
+            pair = ((ka, hit_a), (kb, hit_b))
+            if ka != kb and "leaf" not in (ka, kb) and any(k.startswith("fruit:") for k in (ka, kb)):
+                # a stalk (pedicel, peduncle) on one side and a fruit on the other: the gap between
+                # them spans the fruit, and the stalk lies pressed between it and a pad
+                stacked.update(h for k, h in pair if not k.startswith("fruit:"))
+                pair = tuple((k, h) for k, h in pair if k.startswith("fruit:"))
+            for kind, hit in pair:
                 found[kind] = max(found.get(kind, 0.0), w)
                 parts.setdefault(kind, set()).add(hit)
         if not found:
@@ -406,7 +414,7 @@ class TrussPhysics:
             return "leaf", max(found.values())
         kind = max(found, key=lambda k: found[k])
         if kind.startswith("fruit:"):  # jaws close on a fruit where they touch it (a stem is clamped)
-            return kind, self._touch_width(gripper, sorted(parts[kind]))
+            return kind, self._touch_width(gripper, sorted(parts[kind] | stacked))
         return kind, found[kind]
 
     def _touch_width(self, gripper: str, parts: list[tuple[int, int]]) -> float:
@@ -630,15 +638,18 @@ class TrussPhysics:
 
     def _check_slip(self) -> None:
         """The tomato grasp gives (the fruit is let go) when the fruit has slid `SLIP_M` in the
-        jaws (the grasp carries at most the friction force, so a larger pull draws the fruit out),
-        or when its torque, low-passed over 10 ms like the knuckles', exceeds what friction holds."""
+        jaws while the grasp carries what friction holds (it carries at most the friction force,
+        so a larger pull draws the fruit out; below it the constraint's own give, which lets a
+        free fruit trail the swinging pads, is not sliding), or when its torque, low-passed over
+        10 ms like the knuckles', exceeds what friction holds."""
         gr = self.grasps.get("tomato")
         if gr is None:
             return
         st = p.getConstraintState(gr.cid, physicsClientId=self.cid)
         self._slip_lp += self.dt / (self.dt + 0.01) * (float(np.linalg.norm(st[3:6])) - self._slip_lp)
         rel = np.asarray(self._in_pad_frame(gr.pad, gr.body, gr.link)[0])
-        if float(np.linalg.norm(rel - gr.rel_pos)) > SLIP_M or self._slip_lp > gr.torque_cap:
+        at_friction = float(np.linalg.norm(st[:3])) >= SLIP_LOAD * gr.force_cap
+        if (at_friction and float(np.linalg.norm(rel - gr.rel_pos)) > SLIP_M) or self._slip_lp > gr.torque_cap:
             self.release("tomato")
             self.slipped["tomato"] = True
 

@@ -24,6 +24,7 @@ from controller.observation import ObservationBuilder
 from controller.perception import Target
 from controller.robot_model import DEFAULT_MODEL
 from controller.safety import SafetyLimits, Status
+from controller.smoothing import Smoother
 
 KIN = DualArmKinematics()
 HOME = DEFAULT_MODEL.home_dual()
@@ -105,12 +106,12 @@ class FakeGrippers:
         self.calls.append(("detach", "tomato"))
         self.states["tomato"] = "DETACHED"
 
-    def open(self, node: str, timeout: float = 2.0) -> None:
+    def open(self, node: str, timeout: float = 2.0, clear: float | None = None) -> None:
         self.calls.append(("open", node))
         self.states[node] = "OPEN"
 
     def state(self, node: str):
-        return types.SimpleNamespace(state=self.states[node])
+        return types.SimpleNamespace(state=self.states[node], width=0.12 if self.states[node] == "OPEN" else 0.01)
 
 
 @dataclass
@@ -207,6 +208,65 @@ def test_every_command_keeps_the_step_bound_and_the_joint_margin():
         assert np.abs(q_next - q).max() <= v_max  # the smoothed command: never faster than the joints can go
         q = q_next
     assert "JOINT_LIMIT" in ctl.statuses  # the push ran into the margin and was held there
+
+
+def policy_run(steps: int) -> tuple[list[np.ndarray], int, float]:
+    """The hint policy's approach at `steps` policy steps a cycle: the integrator's joints each
+    POLICY cycle, the cycles to CLOSE_IN, and the most the integrator led the sent joints (rad)."""
+    ctl = controller(hint_policy(), limits=ApproachLimits(policy_steps=steps))
+    q, points, lead = HOME.copy(), [], 0.0
+    for k in range(400):
+        q = ctl.update(Reading(q=q, age=0.0, estop=False, protective_stop=False, link_ok=True))
+        if ctl.phase is not Phase.POLICY:
+            return points, k + 1, lead
+        points.append(ctl.guard.q_cmd.copy())
+        lead = max(lead, float(np.abs(ctl.guard.q_cmd - ctl.smoother.position).max()))
+    raise AssertionError("the policy phase did not end")
+
+
+def test_two_policy_steps_a_cycle_walk_the_one_step_path_faster():
+    one, n1, _ = policy_run(1)
+    two, n2, lead = policy_run(2)
+    assert n2 <= 0.7 * n1  # about twice as fast once the smoother has caught up
+    j = 0  # every cycle's joints lie on the one-step path, in its order
+    for q in two:
+        d = [float(np.abs(q - p).max()) for p in one[j:]]
+        k = int(np.argmin(d))
+        assert d[k] < 1e-9
+        j += k + 1
+    lim = ApproachLimits()
+    assert lead <= lim.max_lead + 1e-9  # the commanded joints never run far ahead of the sent ones
+    assert lead > math.radians(1.0) + 1e-6  # and the second step was taken (one step alone leads by ≤ 1°)
+
+
+@pytest.mark.parametrize("steps", [1, 2])
+def test_arms_that_lag_as_the_jaka_stream_does_stay_within_the_default_following_error(steps):
+    """The arms modelled as the JAKA driver's stream moves them (controller/jaka/driver.py: ruckig
+    at 8 ms, its default limits) towards each cycle's command: a 40° approach at the robot PC's
+    default limits ends without HALT_TRACKING, at one or two policy steps a cycle."""
+    from controller.jaka.driver import JakaTcpDriver
+
+    drv = JakaTcpDriver()
+    tomato, branch, _ = reachable_targets(40.0)
+    ctl = ApproachController(hint_policy(), ObservationBuilder("relative"), tomato, branch, "left", HOME,
+                             ApproachLimits(policy_steps=steps), SafetyLimits(), period=1 / 30)
+    arms = Smoother(HOME, period=DEFAULT_MODEL.arm.servo_period, v_max=drv.v_max, a_max=drv.accel, j_max=drv.jerk)
+    q = HOME.copy()
+    for _ in range(400):
+        cmd = ctl.update(Reading(q=q, age=0.0, estop=False, protective_stop=False, link_ok=True))
+        for _ in range(round((1 / 30) / DEFAULT_MODEL.arm.servo_period)):
+            q = arms.step(cmd)
+        if ctl.finished:
+            break
+    assert ctl.phase is Phase.DONE and ctl.status is None, ctl.statuses
+
+
+def test_the_guard_bounds_a_cycle_by_its_policy_steps():
+    ctl = controller(lambda obs: np.full(12, 3.0), limits=ApproachLimits(policy_steps=3))
+    assert math.isclose(ctl.guard.limits.step_bound, 3 * SafetyLimits().step_bound)
+    assert math.isclose(ctl.guard.limits.max_tracking_error, 3 * SafetyLimits().max_tracking_error)
+    with pytest.raises(ValueError, match="policy_steps"):
+        ApproachLimits(policy_steps=0)
 
 
 def test_a_nan_from_the_policy_halts_where_the_arms_are():

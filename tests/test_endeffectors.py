@@ -54,6 +54,19 @@ def test_close_detach_release(rig):
     assert client.open("branch").width == pytest.approx(0.12, abs=1e-3)
 
 
+def test_opening_until_clear_returns_on_the_way_and_the_jaws_go_on_opening(rig):
+    client, nodes = rig
+    nodes["branch"].object_width = 0.012
+    client.close_on_object("branch")
+    t0 = time.monotonic()
+    s = client.open("branch", clear=0.042)
+    early = time.monotonic() - t0
+    assert s.state == "OPENING" and 0.042 <= s.width < 0.12  # free of the peduncle, not yet open
+    t0 = time.monotonic()
+    assert client.open("branch").state == "OPEN"  # and they do open all the way
+    assert early < 0.6 and time.monotonic() - t0 > 0.2  # 3 cm of the 10.8 cm of travel (0.15 m/s)
+
+
 def test_a_fruit_that_slips_out_during_detach_fails_it_at_once(rig):
     import threading
 

@@ -309,6 +309,20 @@ def test_the_shipped_example_config_is_the_schema_and_valid():
     load_config(ROOT / "systemd" / "harvester.toml", base=ROOT)
 
 
+def test_policy_steps_above_the_arms_rated_speed_are_refused(tmp_path):
+    from controller.config import ConfigError, load_config
+
+    text = (ROOT / "systemd" / "harvester.toml").read_text()
+    ok = tmp_path / "ok.toml"
+    ok.write_text(text.replace("policy_steps_per_cycle = 2", "policy_steps_per_cycle = 6"))
+    assert load_config(ok, base=ROOT)["harvest"]["policy_steps_per_cycle"] == 6  # 6 × 1° at 30 Hz: 180 deg/s
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("policy_steps_per_cycle = 2", "policy_steps_per_cycle = 6")
+                   .replace("max_joint_step_deg = 1.0", "max_joint_step_deg = 1.5"))
+    with pytest.raises(ConfigError, match="above the arms' rated 180 deg/s"):
+        load_config(bad, base=ROOT)
+
+
 def test_truss_mode_records_the_truss_and_its_fruits(tmp_path, rig):
     """`harvest.mode = "truss"`: the service harvests a truss an iteration and records it with its
     fruits' attempts (a simple scene is a truss of one fruit)."""

@@ -120,6 +120,25 @@ def test_a_leaf_between_the_jaws_is_a_leaf(scene):
         assert ph.grasp("tomato") == "leaf" and ph.holding("tomato") is None  # pinched, holds nothing
 
 
+@pytest.mark.parametrize("side", [1, -1])
+def test_a_stalk_between_a_pad_and_the_fruit_is_closed_on_with_the_fruit(scene, side):
+    """A stalk pressed between either pad and the fruit: the jaws close on the fruit (the gap
+    between the stalk and the far pad's hit spans the fruit, not the stalk), to the fruit's width
+    and the stalk's together."""
+    s = copy.deepcopy(scene)
+    tcp = goal_tcp(s)["tomato"]
+    x = tcp[:3, 0]  # the jaw axis
+    pos = np.asarray(s.tomato_center) + side * (s.tomato_radius + 0.004) * x
+    r = tcp[:3, :3] @ np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]])
+    quat = p.getQuaternionFromAxisAngle(*_axis_angle(r))
+    s.obstacles.append(Obstacle("stem.test", "stem", "leaflet", tuple(pos), tuple(quat), (0.03, 0.02, 0.004)))
+    with TrussPhysics(s) as ph:
+        run(ph, {"tomato": tcp, "branch": far()}, {"tomato": OPEN, "branch": OPEN}, 0.1)
+        kind, width = ph.between_jaws("tomato")
+        assert kind == "fruit:0"
+        assert 2 * s.tomato_radius + 0.003 < width < 2 * s.tomato_radius + 0.01  # the stalk is not crushed into it
+
+
 def _axis_angle(r: np.ndarray) -> tuple[list[float], float]:
     ang = float(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
     axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
@@ -193,6 +212,23 @@ def test_jaws_off_the_fruits_centre_close_where_they_touch_it_not_on_the_rays_ch
         assert width == pytest.approx(2 * scene.tomato_radius, abs=0.0005)
         run(ph, {"tomato": tcp, "branch": far()}, {"tomato": width, "branch": OPEN}, 0.3)
         assert ph.fruit_displacement(0) < 0.005 and not ph.detached
+
+
+def test_a_brisk_twist_off_below_what_friction_holds_keeps_the_fruit_in_the_hand(scene):
+    """The bend-and-pull in 0.2 s (0.5 s on the firmware) with 20 N a pad: the pedicel breaks and
+    the fruit stays in the jaws; the constraint's give while the pads swing, far below the 24 N
+    that friction holds, is not the fruit sliding out."""
+    tcp = goal_tcp(scene)
+    with TrussPhysics(scene) as ph:
+        w = {"tomato": OPEN, "branch": OPEN}
+        run(ph, tcp, w, 0.2)
+        w = {g: ph.between_jaws(g)[1] for g in w}
+        run(ph, tcp, w, 0.2)
+        assert ph.grasp("tomato", force=20.0) == "fruit:0" and ph.grasp("branch", force=20.0) == "peduncle"
+        n = int(0.2 / ph.dt)
+        for k in range(1, n + 1):
+            ph.step(tcp, w, ph.dt, {"tomato": TWIST_RAD * k / n}, {"tomato": PULL_M * k / n})
+        assert ph.detached == {0} and ph.holding("tomato") == "fruit:0" and not ph.slipped["tomato"]
 
 
 def test_a_pull_beyond_what_friction_holds_draws_the_fruit_out_of_the_jaws(scene):

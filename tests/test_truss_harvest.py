@@ -305,6 +305,18 @@ def test_the_way_back_starts_behind_where_the_arms_stopped():
     assert backout_path(path[:1], q) == path[:1] and backout_path([], q) == []
 
 
+def test_the_way_back_with_a_fruit_keeps_one_policy_step_a_cycle():
+    from controller.harvester import paced
+
+    step = np.radians(1.0)
+    path = [np.zeros(12), np.full(12, np.radians(2.0)), np.full(12, np.radians(2.5)), np.full(12, np.radians(6.5))]
+    out = paced(path, step)
+    assert all(np.abs(b - a).max() <= step + 1e-12 for a, b in zip(out, out[1:]))
+    assert [any(np.allclose(o, p) for o in out) for p in path] == [True] * 4  # every recorded point is kept
+    assert len(out) == 1 + 2 + 1 + 4  # and only as many put in between as the pace needs
+    assert paced([], step) == [] and len(paced(path[:1], step)) == 1
+
+
 def test_an_estop_mid_truss_stops_both_arms_and_the_record_keeps_the_pick(tmp_path):
     """The e-stop comes while the tomato arm carries its picked fruit to the bin: both arms stop
     where they are, nothing moves again until an operator resets it, and the truss's record says

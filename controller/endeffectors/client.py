@@ -127,9 +127,10 @@ class EndEffectorClient:
         return seq
 
     def execute(self, node: str, command: str, done: set[str], timeout: float, force_pct: int = 50,
-                fail: dict[str, str] | None = None) -> GripperState:
+                fail: dict[str, str] | None = None, wide: float | None = None) -> GripperState:
         """Send `command` and wait until the gripper reports one of `done` for it; GripperError otherwise,
-        at once when it reports a state of `fail` (state → what that means) for it.
+        at once when it reports a state of `fail` (state → what that means) for it. `wide` (m): also
+        done once it reports OPENING at least this wide.
         A frame the node has not echoed within `RESEND_S` is sent again with the same seq (a frame
         lost on the bus must not fail the attempt; the node runs a repeated seq only once)."""
         if not self.alive(node):
@@ -144,7 +145,8 @@ class EndEffectorClient:
                     self.send(node, command, force_pct, seq=seq)
                     self.resent += 1
                     t_sent = time.monotonic()
-                if g.seq_echo == seq and g.state in done:
+                if g.seq_echo == seq and (g.state in done or (wide is not None and g.state == "OPENING"
+                                                              and g.width >= wide)):
                     return self.state(node)
                 if g.seq_echo == seq and g.state == "FAULT":
                     raise GripperError(f"{node} gripper: {command} failed with fault {g.fault}")
@@ -165,8 +167,10 @@ class EndEffectorClient:
             raise GripperError(f"{node} gripper closed on nothing")
         return s
 
-    def open(self, node: str, timeout: float = 2.0) -> GripperState:
-        return self.execute(node, "OPEN", {"OPEN"}, timeout)
+    def open(self, node: str, timeout: float = 2.0, clear: float | None = None) -> GripperState:
+        """Open the jaws; `clear` (m): return as soon as they are this wide on the way (what they
+        held is free of them), not only once fully open."""
+        return self.execute(node, "OPEN", {"OPEN"}, timeout, wide=clear)
 
     def detach(self, timeout: float = 3.0) -> GripperState:
         """Twist the held fruit off; a fruit that slips out of the jaws on the way (they close on

@@ -32,8 +32,8 @@ class JakaTcpDriver(ArmDriver):
 
     def __init__(self, host: str = "10.5.5.100", command_port: int = 10001, state_port: int = 10000,
                  name: str = "arm", command_timeout: float = 2.0, servo_timeout: float = 3.0,
-                 power_timeout: float = 10.0, speed_fraction: float = 0.5, accel: float = 2 * np.pi,
-                 jerk: float = 40 * np.pi, stale_feed: float = 0.2) -> None:
+                 power_timeout: float = 10.0, speed_fraction: float = 0.5, accel: float = 4 * np.pi,
+                 jerk: float = 80 * np.pi, stale_feed: float = 0.2) -> None:
         self.name = name
         self.host, self.command_port, self.state_port = host, int(command_port), int(state_port)
         self.command_timeout, self.servo_timeout, self.power_timeout = command_timeout, servo_timeout, power_timeout
