@@ -214,17 +214,24 @@ def test_jaws_off_the_fruits_centre_close_where_they_touch_it_not_on_the_rays_ch
         assert ph.fruit_displacement(0) < 0.005 and not ph.detached
 
 
+def grip_both(ph: TrussPhysics, tcp, tomato_force: float) -> dict[str, float]:
+    """Jaws at the IK goal closed on the fruit (`tomato_force` N a pad) and the peduncle (20 N);
+    returns the jaw widths (m)."""
+    w = {"tomato": OPEN, "branch": OPEN}
+    run(ph, tcp, w, 0.2)
+    w = {g: ph.between_jaws(g)[1] for g in w}
+    run(ph, tcp, w, 0.2)
+    assert ph.grasp("tomato", force=tomato_force) == "fruit:0" and ph.grasp("branch", force=20.0) == "peduncle"
+    return w
+
+
 def test_a_brisk_twist_off_below_what_friction_holds_keeps_the_fruit_in_the_hand(scene):
     """The bend-and-pull in 0.2 s (0.5 s on the firmware) with 20 N a pad: the pedicel breaks and
     the fruit stays in the jaws; the constraint's give while the pads swing, far below the 24 N
     that friction holds, is not the fruit sliding out."""
     tcp = goal_tcp(scene)
     with TrussPhysics(scene) as ph:
-        w = {"tomato": OPEN, "branch": OPEN}
-        run(ph, tcp, w, 0.2)
-        w = {g: ph.between_jaws(g)[1] for g in w}
-        run(ph, tcp, w, 0.2)
-        assert ph.grasp("tomato", force=20.0) == "fruit:0" and ph.grasp("branch", force=20.0) == "peduncle"
+        w = grip_both(ph, tcp, tomato_force=20.0)
         n = int(0.2 / ph.dt)
         for k in range(1, n + 1):
             ph.step(tcp, w, ph.dt, {"tomato": TWIST_RAD * k / n}, {"tomato": PULL_M * k / n})
@@ -236,11 +243,7 @@ def test_a_pull_beyond_what_friction_holds_draws_the_fruit_out_of_the_jaws(scene
     the branch held slides the fruit out: the grasp is let go and the pedicel holds."""
     tcp = goal_tcp(scene)
     with TrussPhysics(scene) as ph:
-        w = {"tomato": OPEN, "branch": OPEN}
-        run(ph, tcp, w, 0.2)
-        w = {g: ph.between_jaws(g)[1] for g in w}
-        run(ph, tcp, w, 0.2)
-        assert ph.grasp("tomato", force=2.0) == "fruit:0" and ph.grasp("branch", force=20.0) == "peduncle"
+        w = grip_both(ph, tcp, tomato_force=2.0)
         pulled = dict(tcp)
         pulled["tomato"] = tcp["tomato"].copy()
         for k in range(1, 31):
