@@ -90,10 +90,6 @@ class Reading:
                    link_ok=left.link_ok and right.link_ok)
 
 
-#: the arms' rated joint acceleration (rad/s², jaka.md: 720 deg/s²)
-RATED_ACCELERATION = math.radians(720)
-
-
 def approach_smoothing(policy_steps: int) -> dict[str, float]:
     """The approach smoother's limits for `policy_steps` policy steps a cycle: the default
     smoother's velocity (45 deg/s) and acceleration (300 deg/s²) times the steps, at most the arms'
@@ -101,7 +97,7 @@ def approach_smoothing(policy_steps: int) -> dict[str, float]:
     follows the deltas' integrator as closely at n times the pace (rad/s, rad/s², rad/s³)."""
     n = max(1, int(policy_steps))
     return {"v_max": min(math.radians(45) * n, DEFAULT_MODEL.arm.max_joint_speed),
-            "a_max": min(math.radians(300) * n, RATED_ACCELERATION), "j_max": math.radians(6000) * n * n}
+            "a_max": min(math.radians(300) * n, DEFAULT_MODEL.arm.max_joint_accel), "j_max": math.radians(6000) * n * n}
 
 
 class ApproachController:

@@ -28,11 +28,12 @@ log = logging.getLogger("controller.jaka")
 
 
 class JakaTcpDriver(ArmDriver):
-    """One arm. Inside: rad, m, s. `speed_fraction` scales the 180°/s limit for the stream."""
+    """One arm. Inside: rad, m, s. `speed_fraction` scales the 180°/s limit for the stream; `accel`
+    (rad/s²) is the arm's rated acceleration unless given."""
 
     def __init__(self, host: str = "10.5.5.100", command_port: int = 10001, state_port: int = 10000,
                  name: str = "arm", command_timeout: float = 2.0, servo_timeout: float = 3.0,
-                 power_timeout: float = 10.0, speed_fraction: float = 0.5, accel: float = 4 * np.pi,
+                 power_timeout: float = 10.0, speed_fraction: float = 0.5, accel: float | None = None,
                  jerk: float = 80 * np.pi, stale_feed: float = 0.2) -> None:
         self.name = name
         self.host, self.command_port, self.state_port = host, int(command_port), int(state_port)
@@ -41,7 +42,7 @@ class JakaTcpDriver(ArmDriver):
         self.period = arm.servo_period
         self.v_max = float(np.clip(speed_fraction, 0.05, 0.95)) * arm.max_joint_speed
         self.step_max = 0.98 * arm.max_joint_speed * self.period  # never more than the limit per 8 ms
-        self.accel, self.jerk = accel, jerk
+        self.accel, self.jerk = arm.max_joint_accel if accel is None else accel, jerk  # rad/s², rad/s³
         self.stale_feed = stale_feed
         self._cmd_sock: socket.socket | None = None
         self._cmd_lock = threading.Lock()
