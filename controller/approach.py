@@ -166,7 +166,11 @@ class ApproachController:
         one (up to `policy_steps`) from the joints the steps so far command, while the integrator
         would stay within `max_lead` of the smoother's output and short of `stop_radius`."""
         lim, dq_max = self.limits, self.builder.task.dq_max
-        total = self._still(self.builder.action_to_delta(self.policy(obs), self.tomato_arm))
+
+        def step(o: np.ndarray) -> np.ndarray:
+            return self._still(self.builder.action_to_delta(self.policy(o), self.tomato_arm))
+
+        total = step(obs)
         q = np.asarray(q_obs, float) + total
         for _ in range(lim.policy_steps - 1):
             if not np.all(np.isfinite(q)) or \
@@ -177,7 +181,7 @@ class ApproachController:
                 o = self.builder.build(q, self.tomato_center, self.branch_point, self.tomato_arm)
             except ValueError:
                 break
-            dq = self._still(self.builder.action_to_delta(self.policy(o), self.tomato_arm))
+            dq = step(o)
             total, q = total + dq, q + dq
         return total
 
