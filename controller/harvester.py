@@ -90,6 +90,9 @@ class HarvestConfig:
     #: the goal hint goes around the plant the look's depth cloud shows (controller/route.py;
     #: config `harvest.route`; policies whose observation has the goal hint)
     route: bool = True
+    #: each approach takes the jaws it closes to a width round what they are to hold
+    #: (`preshape_width`; config `harvest.preshape_jaws`), not wide open: the close is shorter
+    preshape_jaws: bool = True
     rate_hz: float = DEFAULT_TASK.rate_hz
     realtime: bool = False
     #: the robot PC's limits (the config schema's defaults); the simulated rig passes its own
@@ -119,6 +122,20 @@ class Attempt:
     trace: list = field(default_factory=list)  # measured joints during the approach (rad)
 
 
+#: m: how far the pre-shaped jaws stand off what they are to close on, each side (the TCP's
+#: close-in radius, 1 cm, and the perception's error on the fruit's radius)
+PRESHAPE_MARGIN_M = 0.015
+#: m: the thickest peduncle the branch jaws are pre-shaped for (ApproachLimits: 8-15 mm)
+PEDUNCLE_MAX_M = 0.015
+
+
+def preshape_width(gripper: str, tomato_radius: float) -> float:
+    """The jaw width (m) an approach pre-shapes `gripper` to: the fruit's diameter (from
+    `tomato_radius`, m) or the thickest peduncle's, and `PRESHAPE_MARGIN_M` each side."""
+    held = 2.0 * float(tomato_radius) if gripper == "tomato" else PEDUNCLE_MAX_M
+    return held + 2.0 * PRESHAPE_MARGIN_M
+
+
 def thinned(points: list[np.ndarray], speed: float, period: float) -> list[np.ndarray]:
     """Every k-th of the joint `points` (rad), the last kept, so that one a `period` (s) walks
     them at `speed` (rad/s) on the joint that moves most between two of them."""
@@ -128,17 +145,25 @@ def thinned(points: list[np.ndarray], speed: float, period: float) -> list[np.nd
 
 
 def paced(points: list[np.ndarray], step: float) -> list[np.ndarray]:
-    """The joint `points` (rad) with points put in between, on the straight joint line, wherever
-    one joint moves more than `step` (rad) from one to the next: walked one a cycle, the way
-    back with a fruit in hand keeps the pace the policy was trained at (one step a cycle), also
-    where the approach took several a cycle."""
+    """The joint `points` (rad) walked at `step` (rad) on the joint that moves most from one to
+    the next: points put in between, on the straight joint line, where they lie farther apart
+    (the approach took several policy steps a cycle), and points nearer than a step to the one
+    kept before them passed over (the arms at rest while they arrived, the close-in's creep: one
+    a cycle, they would stand still), the last point kept. Walked one a cycle, the way back with
+    a fruit in hand keeps the pace the policy was trained at (one step a cycle)."""
     if not points:
         return []
     out = [np.asarray(points[0], float)]
     for b in points[1:]:
         a, b = out[-1], np.asarray(b, float)
-        n = int(np.ceil(float(np.abs(b - a).max()) / step - 1e-9)) if step > 0 else 1
+        d = float(np.abs(b - a).max())
+        if step > 0 and d < step - 1e-9:
+            continue
+        n = int(np.ceil(d / step - 1e-9)) if step > 0 else 1
         out += [a + (b - a) * (k / n) for k in range(1, n)] + [b]
+    last = np.asarray(points[-1], float)
+    if len(points) > 1 and not np.array_equal(out[-1], last):
+        out.append(last)
     return out
 
 
@@ -509,8 +534,7 @@ class Harvester:
             raise AttemptFailed("APPROACH", f"{Status.HALT_STALE_PERCEPTION.value}: the target is from a frame "
                                             f"{age:.2f} s old")
         for g in ("tomato",) if held is not None else ("tomato", "branch"):
-            if self.grippers.state(g).state != "OPEN":  # still opening from the last drop or release
-                self._gripper(lambda g=g: self.grippers.open(g))
+            self._ready_jaws(g, target)
         q0, _, _ = self._joints()
         ctl = ApproachController(self.policy, self.builder, target.tomato_center, target.branch_point,
                                  att.tomato_arm, q0, self.cfg.approach, self.cfg.safety,
@@ -600,24 +624,44 @@ class Harvester:
         if ctl.phase is not Phase.DONE:
             raise AttemptFailed("APPROACH", "timeout")
 
+    def _ready_jaws(self, gripper: str, target: Target) -> None:
+        """`gripper`'s jaws ready for the approach: jaws that are not open (holding, closed,
+        faulted) are opened before the arms move; open ones are sent to `preshape_width` round
+        what they are to close on (`cfg.preshape_jaws`) and move while the arms do, or, without
+        it, waited for until wide open (still opening from the last drop or release)."""
+        st = self.grippers.state(gripper).state
+        width = preshape_width(gripper, target.tomato_radius) if self.cfg.preshape_jaws else None
+        if st not in ("OPEN", "OPENING") or (width is None and st != "OPEN"):
+            self._gripper(lambda: self.grippers.open(gripper, width=width))
+        elif width is not None:
+            self._gripper(lambda: self.grippers.preshape(gripper, width))
+
     def _follow(self, points: list[np.ndarray], state_name: str, speed: float | None = None,
-                watch: Callable[[np.ndarray, int], None] | None = None, gentle: bool = False) -> None:
+                watch: Callable[[np.ndarray, int], None] | None = None, gentle: bool = False,
+                smoother: Smoother | None = None, settle: bool = True) -> Smoother | None:
         """Stream recorded joint points back through the smoother at the loop rate; `speed`
         (rad/s, at most the arms' rating): the smoother's joint speed, and every k-th point so that
         the path is walked that fast (default: one point a cycle, smoothed as the approach was;
         `gentle`: as one policy step a cycle was, for `paced` points with a fruit in hand).
         `watch(q, left)`: called each cycle with the measured joints (rad) and the points still to
-        send (one a cycle)."""
+        send (one a cycle). `smoother`: the one a walk before this left moving (`settle=False`),
+        carried on at this walk's limits; `settle`: end once the arms rest at the last point
+        (False: once it is sent, the arms still moving: the next walk carries on). Returns the
+        smoother."""
         if not points:
-            return
-        q0, _, _ = self._joints()
+            return smoother
         period = 1.0 / self.cfg.rate_hz
-        if speed is None:  # the approach's own smoothing: its recorded points, one a cycle
-            sm = Smoother(q0, period=period, **approach_smoothing(1 if gentle else self.cfg.approach.policy_steps))
-        else:
+        limits = approach_smoothing(1 if gentle else self.cfg.approach.policy_steps)
+        if speed is not None:
             speed = min(speed, DEFAULT_MODEL.arm.max_joint_speed)
-            sm = Smoother(q0, period=period, v_max=speed)
+            limits = {"v_max": speed}
             points = thinned(points, speed, period)
+        if smoother is None:
+            q0, _, _ = self._joints()
+            sm = Smoother(q0, period=period, **limits)
+        else:
+            sm = smoother
+            sm.set_limits(**limits)
         loop = RealtimeLoop(self.cfg.rate_hz)
         it = iter(points)
         last = {"q": points[-1], "tail": 0, "sent": 0}
@@ -644,9 +688,12 @@ class Harvester:
             self.healthy()
             if watch is not None:
                 watch(q, len(points) - last["sent"])
+            if not settle:
+                return last["sent"] < len(points)
             return not (nxt is None and sm.stopped and np.abs(q - last["q"]).max() < math.radians(0.5)) and last["tail"] < 60
 
         loop.run(cycle, max_cycles=int(self.cfg.timeouts[state_name] * self.cfg.rate_hz))
+        return sm
 
     def _halt(self) -> None:
         """The first step of every recovery: RECOVER, and both arms stopped where they are."""

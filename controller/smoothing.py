@@ -52,6 +52,12 @@ class Smoother:
         self.inp.target_acceleration = [0.0] * n
         self.position = np.array(q, dtype=float)
 
+    def set_limits(self, v_max: float, a_max: float = math.radians(300), j_max: float = math.radians(6000)) -> None:
+        """New joint limits (rad/s, rad/s², rad/s³) from the next step on, the motion carried on
+        from where it is (a speed above the new `v_max` is braked down to it)."""
+        n = len(self.position)
+        self.inp.max_velocity, self.inp.max_acceleration, self.inp.max_jerk = [v_max] * n, [a_max] * n, [j_max] * n
+
     def step(self, target: np.ndarray) -> np.ndarray:
         self.inp.control_interface = ControlInterface.Position
         self.inp.target_position = list(map(float, target))

@@ -41,6 +41,7 @@ from controller.harvester import Attempt, AttemptFailed, Harvester, backout_path
 from controller.lookahead import LookAhead
 from controller.perception import NoTarget
 from controller.robot_model import DEFAULT_MODEL
+from controller.smoothing import Smoother
 from controller.task import other_arm
 from controller.view import arm_hides
 
@@ -379,28 +380,42 @@ class TrussHarvester(Harvester):
         # the fruit in hand among the truss: one policy step a cycle (`paced`)
         back = paced([_joined(_half(p, arm), arm, still) for p in reversed(path)], self.builder.task.dq_max)
         t0 = self._enter("RETREAT", att)
-        self._follow(back[: self.cfg.retreat_steps], "RETREAT", gentle=True)
+        # one walk: the arm does not stop between the retreat and the way to the bin
+        sm = self._follow(back[: self.cfg.retreat_steps], "RETREAT", gentle=True, settle=False)
         self._check_fruit_in_hand("RETREAT")
         self._leave("RETREAT", t0, att)
         t0 = self._enter("BIN", att)
-        self._walk_back(back[self.cfg.retreat_steps:] or back[-1:], "BIN", arm, watch=self._look_watch(arm),
-                        gentle=True)
-        td = time.monotonic()
-        self._open_clear("tomato")  # the fruit drops into the bin
+        held = self.grippers.state("tomato").width
+        look = self._look_watch(arm)
+        opened: list[float] = []
+
+        def watch(q: np.ndarray, left: int) -> None:
+            if look is not None:
+                look(q, left)
+            if left == 0 and not opened:  # the last point sent: the fruit drops as the arm comes to rest
+                opened.append(time.monotonic())
+                self._gripper(lambda: self.grippers.send("tomato", "OPEN"))
+        self._walk_back(back[self.cfg.retreat_steps:] or back[-1:], "BIN", arm, watch=watch,
+                        gentle=True, smoother=sm, origin=self.kin.tcp(arm, _half(back[0], arm))[:3, 3])
+        td = opened[0] if opened else time.monotonic()
+        self._open_clear("tomato", held)  # the fruit is in the bin once the jaws are clear of it
         self._drop_s = time.monotonic() - td
         self._leave("BIN", t0, att)
 
     def _walk_back(self, points: list[np.ndarray], state_name: str, arm: str,
-                   watch: Callable[[np.ndarray, int], None] | None = None, gentle: bool = False) -> None:
+                   watch: Callable[[np.ndarray, int], None] | None = None, gentle: bool = False,
+                   smoother: Smoother | None = None, origin: np.ndarray | None = None) -> None:
         """Walk recorded joint `points` back: at the approach's own pace (`gentle`: one policy step a
-        cycle, a fruit in hand) while `arm`'s TCP is within
-        `NEAR_PLANT_M` of where it starts (among the leaves around the truss, where a faster walk
-        cuts the recorded path's corners and brushes them), then at `cfg.return_speed`; `watch`
+        cycle, a fruit in hand) while `arm`'s TCP is within `NEAR_PLANT_M` of where it starts, or
+        of `origin` (m) when given (where the fruit was picked, before the retreat): among the
+        leaves around the truss, where a faster walk cuts the recorded path's corners and brushes
+        them; then at `cfg.return_speed`; `watch`
         as `Harvester._follow` has it, over the whole way (`left` counts the points still to send
-        on both parts)."""
+        on both parts). One walk: the arms do not stop between the parts; `smoother`: the one a
+        walk before this left moving (`Harvester._follow`)."""
         if not points:
             return
-        start = self.kin.tcp(arm, _half(points[0], arm))[:3, 3]
+        start = self.kin.tcp(arm, _half(points[0], arm))[:3, 3] if origin is None else np.asarray(origin, float)
         near = 0
         while near < len(points) and \
                 float(np.linalg.norm(self.kin.tcp(arm, _half(points[near], arm))[:3, 3] - start)) < NEAR_PLANT_M:
@@ -408,9 +423,9 @@ class TrussHarvester(Harvester):
         fast = points[max(near - 1, 0):]
         speed = min(self.cfg.return_speed, DEFAULT_MODEL.arm.max_joint_speed)
         n_fast = len(thinned(fast, speed, 1.0 / self.cfg.rate_hz))
-        self._follow(points[:near], state_name, watch=watch and (lambda q, left: watch(q, left + n_fast)),
-                     gentle=gentle)
-        self._follow(fast, state_name, speed=speed, watch=watch)
+        sm = self._follow(points[:near], state_name, watch=watch and (lambda q, left: watch(q, left + n_fast)),
+                          gentle=gentle, smoother=smoother, settle=False)
+        self._follow(fast, state_name, speed=speed, watch=watch, smoother=sm)
 
     def _look_watch(self, arm: str) -> Callable[[np.ndarray, int], None] | None:
         """The watch of the way to the bin that starts the next fruit's look (`self._ahead`) once
@@ -429,10 +444,9 @@ class TrussHarvester(Harvester):
                 self._ahead = self._start_look(q)
         return watch
 
-    def _open_clear(self, gripper: str) -> None:
-        """Open `gripper` until what it holds is clear of its jaws (`JAW_CLEARANCE_M` wider than
-        it held it); they go on opening."""
-        held = self.grippers.state(gripper).width
+    def _open_clear(self, gripper: str, held: float) -> None:
+        """Open `gripper` until what it held, `held` (m) wide, is clear of its jaws
+        (`JAW_CLEARANCE_M` wider); they go on opening."""
         self._gripper(lambda: self.grippers.open(gripper, clear=held + JAW_CLEARANCE_M))
 
     def _release_and_home(self, res: TrussHarvest, branch_path: list[np.ndarray]) -> None:

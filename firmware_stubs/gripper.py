@@ -1,7 +1,8 @@
 """Firmware stand-ins for the two grippers on the CAN bus (python-can; messages from the DBC).
 
 Each node runs its own thread: status every 20 ms, heartbeat every 100 ms, jaws moving at a
-finite speed, force building up on an object. It decodes with cantools directly (not the
+finite speed (an OPEN with a Width takes them to it, narrower or wider, without gripping),
+force building up on an object. It decodes with cantools directly (not the
 controller's client code). Faults on request: `stall` (the next close stops half-way and
 reports STALL), `mute_heartbeat`, `ignore_commands`, `overtemp`.
 """
@@ -39,6 +40,7 @@ class GripperNode:
         self.state, self.width, self.force, self.seq = "OPEN", OPEN_WIDTH, 0.0, 0
         self.object_width: float | None = None  # m: what lies between the jaws (None: nothing)
         self.goal = "OPEN"
+        self.open_to = OPEN_WIDTH  # m: the width an OPEN goes to (its Width; fully open without one)
         self.force_pct = 50
         self.fault = "NONE"
         self.faults: set[str] = set()
@@ -47,6 +49,7 @@ class GripperNode:
         self._lock = threading.Lock()
         self._t0 = time.monotonic()
         self.commands: list[str] = []
+        self.closed_from: list[float] = []  # m: the width each CLOSE began at
 
     def start(self) -> "GripperNode":
         threading.Thread(target=self._rx, name=f"gripper-{self.node}-rx", daemon=True).start()
@@ -82,9 +85,10 @@ class GripperNode:
                 sig = self.m_cmd.decode(bytes(msg.data), decode_choices=True)
             except Exception:
                 continue  # a malformed frame is ignored, as a CAN node would
-            self._command(str(sig["Command"]), int(sig["ForcePct"]), int(sig["Seq"]))
+            self._command(str(sig["Command"]), int(sig["ForcePct"]), int(sig["Seq"]), float(sig["Width"]) / 1000.0)
 
-    def _command(self, cmd: str, force_pct: int, seq: int) -> None:
+    def _command(self, cmd: str, force_pct: int, seq: int, width: float = 0.0) -> None:
+        """Run one command; `width` (m): where an OPEN takes the jaws (0: fully open)."""
         with self._lock:
             if seq == self.seq and self.commands and self.commands[-1] == cmd:
                 return  # the client repeated a frame it saw no echo of: already done, echoed again
@@ -92,7 +96,8 @@ class GripperNode:
             self.seq = seq
             if cmd == "RESET":
                 self.fault = "NONE"
-                self.state = "OPEN" if self.width >= OPEN_WIDTH - 1e-4 else "HOLDING" if self.force > 0 else "CLOSED_EMPTY"
+                self.state = "HOLDING" if self.force > 0 else "OPEN" if self.width >= self.open_to - 1e-4 \
+                    else "CLOSED_EMPTY"
                 self.goal = self.state
                 return
             if self.state == "FAULT":
@@ -102,8 +107,10 @@ class GripperNode:
                     self._set_fault("OVERTEMP")
                     return
                 self.state, self.goal, self.force_pct = "CLOSING", "CLOSED", force_pct
+                self.closed_from.append(self.width)
             elif cmd == "OPEN":
                 self.state, self.goal, self.force = "OPENING", "OPEN", 0.0
+                self.open_to = min(width, OPEN_WIDTH) if width > 0 else OPEN_WIDTH
             elif cmd == "DETACH":
                 if self.node == "tomato" and self.state == "HOLDING":
                     self.state = "DETACHING"
@@ -165,9 +172,15 @@ class GripperNode:
                     self.state, self.force = "HOLDING", 0.5 * self.force_pct  # N
                 else:
                     self.state = "CLOSED_EMPTY"
-        elif self.state == "OPENING":
-            self.width = min(OPEN_WIDTH, self.width + SPEED * dt)
-            if self.width >= OPEN_WIDTH - 1e-6:
+        elif self.state == "OPENING":  # towards `open_to`, either way; a narrowing stops at what lies between
+            if self.width < self.open_to:
+                self.width = min(self.open_to, self.width + SPEED * dt)
+                done = self.width >= self.open_to - 1e-6
+            else:
+                stop_at = max(self.open_to, self.object_width or 0.0)
+                self.width = max(stop_at, self.width - SPEED * dt)
+                done = self.width <= stop_at + 1e-6
+            if done:
                 self.state = "OPEN"
         elif self.state == "DETACHING" and now >= self._detach_until:
             self.state = "DETACHED"

@@ -80,6 +80,8 @@ class BenchOptions:
                               "harvest.look_ahead)", flag="--no-look-ahead")
     route: bool = option(True, "hil, truss: the goal hint keeps its direct line, blind to the plant (config "
                          "harvest.route)", flag="--no-route")
+    preshape: bool = option(True, "truss: the approaches leave the jaws wide open, not pre-shaped round what "
+                            "they close on (config harvest.preshape_jaws)", flag="--no-preshape")
 
 
 def cmd_demo(o: DemoOptions) -> int:
@@ -162,7 +164,7 @@ def _bench_hil(o: BenchOptions) -> int:
             raise CliError(f"--tier: unknown tier {tier!r}: choose from {', '.join(TIERS)}")
         res = bench_truss(seeds(o.seeds or "1000000:20"), out, policy, seg, tier=tier, order=o.order,
                           stabilize=o.stabilize, return_speed_deg_s=o.return_speed_deg_s, look_ahead=o.look_ahead,
-                          route=o.route, policy_steps_per_cycle=o.policy_steps_per_cycle)
+                          route=o.route, policy_steps_per_cycle=o.policy_steps_per_cycle, preshape=o.preshape)
         write_json(res, o.json or str(out / "truss.json"))
         return 0
     if o.what == "hil" and (o.perturb_camera_mm > 0 or o.perception_noise_mm is not None):

@@ -58,11 +58,11 @@ BETWEEN_TRUSSES_S = HOME_DWELL_S + 1.0
 def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | None, tier: str = "greenhouse",
                 order: str = "top-down", stabilize: bool = True, scene_timeout: float = 100.0,
                 progress: bool = True, return_speed_deg_s: float | None = None, look_ahead: bool = True,
-                route: bool = True, policy_steps_per_cycle: int | None = None) -> dict:
+                route: bool = True, policy_steps_per_cycle: int | None = None, preshape: bool = True) -> dict:
     """Harvest the truss of each seed of `tier` through the HIL stack; returns the report.
-    `return_speed_deg_s`, `look_ahead`, `route`, `policy_steps_per_cycle`: the service's
-    `harvest.return_speed_deg_s` (None: the schema's), `harvest.look_ahead`, `harvest.route` and
-    `harvest.policy_steps_per_cycle` (None: the schema's)."""
+    `return_speed_deg_s`, `look_ahead`, `route`, `policy_steps_per_cycle`, `preshape`: the service's
+    `harvest.return_speed_deg_s` (None: the schema's), `harvest.look_ahead`, `harvest.route`,
+    `harvest.policy_steps_per_cycle` (None: the schema's) and `harvest.preshape_jaws`."""
 
     from controller.records import RecordStore, truss_summary
 
@@ -72,6 +72,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
                     rig_args=("--tier", tier, "--truss", "--idle-timeout", "25", "--home-dwell",
                               str(HOME_DWELL_S)),
                     harvest={"mode": "truss", "truss_order": order, "look_ahead": look_ahead, "route": route,
+                             "preshape_jaws": preshape,
                              **({} if return_speed_deg_s is None else {"return_speed_deg_s": return_speed_deg_s}),
                              **({} if policy_steps_per_cycle is None else
                                 {"policy_steps_per_cycle": policy_steps_per_cycle})})
@@ -94,6 +95,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
         "return_speed_deg_s": return_speed_deg_s or defaults()["harvest"]["return_speed_deg_s"],
         "look_ahead": look_ahead,
         "route": route,
+        "preshape_jaws": preshape,
         "policy_steps_per_cycle": policy_steps_per_cycle or defaults()["harvest"]["policy_steps_per_cycle"],
         "policy": str(policy), "segmenter": str(segmenter) if segmenter else "simulator mask",
         "trusses": len(scenes),

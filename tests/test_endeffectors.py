@@ -9,8 +9,8 @@ import can
 import pytest
 
 from controller.endeffectors.bus import BusConfig, Codec, open_bus
-from controller.endeffectors.client import EndEffectorClient, GripperError
-from firmware_stubs.gripper import GripperNode
+from controller.endeffectors.client import EndEffectorClient, GripperError, wire_width_mm
+from firmware_stubs.gripper import SPEED, GripperNode
 
 
 @pytest.fixture
@@ -32,11 +32,13 @@ def rig():
 
 def test_dbc_round_trip_and_strict_ranges():
     c = Codec()
-    msg = c.encode("tomato", "CMD", Command="CLOSE", ForcePct=40, Seq=3)
+    msg = c.encode("tomato", "CMD", Command="CLOSE", ForcePct=40, Seq=3, Width=0)
     assert msg.arbitration_id == 0x102
-    assert c.decode(msg) == ("tomato", "CMD", {"Command": "CLOSE", "ForcePct": 40, "Seq": 3})
+    assert c.decode(msg) == ("tomato", "CMD", {"Command": "CLOSE", "ForcePct": 40, "Seq": 3, "Width": 0})
     with pytest.raises(Exception):
-        c.encode("tomato", "CMD", Command="CLOSE", ForcePct=140, Seq=3)
+        c.encode("tomato", "CMD", Command="CLOSE", ForcePct=140, Seq=3, Width=0)
+    with pytest.raises(Exception):  # every signal of the frame is given
+        c.encode("tomato", "CMD", Command="CLOSE", ForcePct=40, Seq=3)
     with pytest.raises(ValueError):
         c.decode(can.Message(arbitration_id=0x182, data=b"\x01", is_extended_id=False))
     assert c.decode(can.Message(arbitration_id=0x555, data=b"", is_extended_id=False)) is None
@@ -65,6 +67,50 @@ def test_opening_until_clear_returns_on_the_way_and_the_jaws_go_on_opening(rig):
     t0 = time.monotonic()
     assert client.open("branch").state == "OPEN"  # and they do open all the way
     assert early < 0.6 and time.monotonic() - t0 > 0.2  # 3 cm of the 10.8 cm of travel (0.15 m/s)
+
+
+def test_the_wire_width_of_an_open():
+    assert wire_width_mm(None) == 0.0  # fully open
+    assert wire_width_mm(0.0903) == 90.5  # 0.5 mm steps
+    assert wire_width_mm(0.2) == 0.0  # wider than the frame carries: fully open
+    for bad in (0.0, -0.01, float("nan")):
+        with pytest.raises(ValueError, match="positive length"):
+            wire_width_mm(bad)
+
+
+def test_pre_shaped_jaws_narrow_without_gripping_and_a_close_goes_on_from_there(rig):
+    client, nodes = rig
+    s = client.open("tomato", width=0.09)
+    assert s.state == "OPEN" and s.width == pytest.approx(0.09, abs=1e-3) and s.force == 0
+    nodes["tomato"].object_width = 0.06
+    t0 = time.monotonic()
+    s = client.close_on_object("tomato")
+    took = time.monotonic() - t0
+    assert s.state == "HOLDING" and s.width == pytest.approx(0.06, abs=1e-3)
+    assert took < 0.8 * (0.12 - 0.06) / SPEED  # from 9 cm, not from wide open
+    client.open("tomato")  # no width: fully open again
+    assert client.state("tomato").width == pytest.approx(0.12, abs=1e-3)
+
+
+def test_a_pre_shape_is_sent_without_waiting_and_stops_at_what_lies_between_the_jaws(rig):
+    client, nodes = rig
+    t0 = time.monotonic()
+    client.preshape("tomato", 0.06)
+    assert time.monotonic() - t0 < 0.05  # the jaws move while the arm does
+    time.sleep(0.05)
+    assert client.state("tomato").state == "OPENING"
+    deadline = time.monotonic() + 2.0
+    while client.state("tomato").state != "OPEN" and time.monotonic() < deadline:
+        time.sleep(0.02)
+    s = client.state("tomato")
+    assert s.state == "OPEN" and s.width == pytest.approx(0.06, abs=1e-3)
+    nodes["branch"].object_width = 0.05  # a narrowing meets what lies between the jaws: it stops there, no grip
+    s = client.open("branch", width=0.03)
+    assert s.state == "OPEN" and s.width == pytest.approx(0.05, abs=1e-3) and s.force == 0
+    nodes["branch"].inject("mute_heartbeat")
+    time.sleep(0.5)
+    with pytest.raises(GripperError, match="node lost"):
+        client.preshape("branch", 0.05)
 
 
 def test_a_fruit_that_slips_out_during_detach_fails_it_at_once(rig):

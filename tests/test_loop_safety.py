@@ -113,6 +113,28 @@ def test_smoother_is_jerk_limited_and_halts_without_a_velocity_step():
     assert dv <= math.radians(300) / 30 + 1e-9  # velocity changes by at most a_max per period
 
 
+def test_new_smoother_limits_carry_the_motion_on_without_a_step():
+    """A walk that goes on at other limits (the way back: among the leaves, then faster) keeps
+    moving: no stop between, the speed changes within the acceleration limit."""
+    sm = Smoother(np.zeros(1), v_max=math.radians(45))
+    goal = np.array([math.radians(60)])
+    vel = []
+    for _ in range(15):
+        sm.step(goal)
+        vel.append(float(sm.velocity[0]))
+    assert vel[-1] == pytest.approx(math.radians(45), rel=1e-3)
+    sm.set_limits(v_max=math.radians(90))
+    for _ in range(40):
+        sm.step(goal)
+        vel.append(float(sm.velocity[0]))
+        if sm.stopped:
+            break
+    assert max(vel) == pytest.approx(math.radians(90), rel=1e-3)
+    assert min(vel[:-1]) > 0  # never at rest before the goal
+    assert sm.position[0] == pytest.approx(goal[0], abs=1e-6)
+    assert np.abs(np.diff(vel)).max() <= math.radians(300) / 30 + 1e-9
+
+
 def test_smoother_lag_is_a_few_cycles():
     sm = Smoother(np.zeros(1))
     n = 0

@@ -11,12 +11,14 @@ import pytest
 from controller.approach import ApproachController, ApproachLimits, Reading
 from controller.classes import CLASS_TOMATO, RIPENESS
 from controller.expert import hint_policy
+from controller.harvester import preshape_width
 from controller.observation import ObservationBuilder
 from controller.perception import Localizer, NoTarget, Target
 from controller.records import RecordStore, truss_summary
 from controller.robot_model import DEFAULT_MODEL
 from controller.safety import SafetyLimits
 from controller.task import other_arm
+from firmware_stubs.gripper import OPEN_WIDTH
 
 
 def _reading(q: np.ndarray) -> Reading:
@@ -245,6 +247,12 @@ def test_a_truss_harvest_on_the_rig_picks_and_brings_both_arms_home():
         q = rig.emu.shared.q
         assert np.abs(q - DEFAULT_MODEL.home_dual()).max() < np.radians(2.0)
         assert rig.grippers["branch"].state == "OPEN" and rig.grippers["tomato"].state == "OPEN"
+        # both jaws closed from where the approach pre-shaped them, not from wide open (this
+        # scene's fruit is too big for that: the tomato jaws were as wide as they open)
+        target = res.fruits[0].target
+        assert rig.grippers["tomato"].closed_from == [
+            pytest.approx(min(preshape_width("tomato", target["tomato_radius"]), OPEN_WIDTH), abs=2e-3)]
+        assert rig.grippers["branch"].closed_from == [pytest.approx(preshape_width("branch", 0.0), abs=2e-3)]
     finally:
         rig.close()
 
@@ -312,8 +320,15 @@ def test_the_way_back_with_a_fruit_keeps_one_policy_step_a_cycle():
     path = [np.zeros(12), np.full(12, np.radians(2.0)), np.full(12, np.radians(2.5)), np.full(12, np.radians(6.5))]
     out = paced(path, step)
     assert all(np.abs(b - a).max() <= step + 1e-12 for a, b in zip(out, out[1:]))
-    assert [any(np.allclose(o, p) for o in out) for p in path] == [True] * 4  # every recorded point is kept
-    assert len(out) == 1 + 2 + 1 + 4  # and only as many put in between as the pace needs
+    assert len(out) == 1 + 2 + 5  # only as many put in between as the pace needs; 2.5° passed over
+    assert np.allclose(out[-1], path[-1]) and np.allclose(out[2], path[1])
+    # the arms at rest while they arrived (the approach's last points repeat) and the close-in's
+    # creep are not walked one a cycle: no cycle of the way back stands still, and none crawls
+    arrived = [np.full(12, np.radians(6.5 + 0.1 * k)) for k in range(1, 4)] + [np.full(12, np.radians(6.8))] * 8
+    back = paced(list(reversed(path + arrived)), step)
+    assert all(np.abs(b - a).max() >= 0.5 * step for a, b in zip(back, back[1:]))
+    assert np.allclose(back[0], arrived[-1]) and np.allclose(back[-1], path[0])  # from where it stood, to the start
+    assert len(back) == 1 + 5 + 3  # 6.8° to 2.5° (4.3°) and on to 0° (2.5°), 1° a cycle at most
     assert paced([], step) == [] and len(paced(path[:1], step)) == 1
 
 

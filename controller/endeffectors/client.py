@@ -8,6 +8,7 @@ gripper is kept with timestamps (time.monotonic). A node whose heartbeat is olde
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -36,6 +37,21 @@ class GripperState:
     heartbeat_stamp: float = 0.0
     heartbeats: int = 0
     history: list = field(default_factory=list)
+
+
+#: mm: the widest OPEN the command frame's Width carries (endeffector.dbc); 0 means fully open
+WIRE_WIDTH_MAX_MM = 127.5
+
+
+def wire_width_mm(width: float | None) -> float:
+    """The command frame's Width (mm, 0.5 mm steps) for an OPEN to `width` (m): 0 (fully open)
+    for None or one wider than the frame carries; ValueError for a width that is not positive."""
+    if width is None:
+        return 0.0
+    if not (width > 0 and math.isfinite(width)):
+        raise ValueError(f"a gripper width must be a positive length in m, got {width!r}")
+    mm = round(width * 2000.0) / 2.0
+    return 0.0 if mm > WIRE_WIDTH_MAX_MM else max(mm, 0.5)
 
 
 class EndEffectorClient:
@@ -113,13 +129,17 @@ class EndEffectorClient:
         raise GripperError(f"no heartbeat from the {' and '.join(lost)} gripper")
 
     # ------------------------------------------------------------------ commands
-    def send(self, node: str, command: str, force_pct: int = 50, seq: int | None = None) -> int:
-        """One command frame; `seq` repeats an earlier frame (the node runs a repeated seq once)."""
+    def send(self, node: str, command: str, force_pct: int = 50, seq: int | None = None,
+             width: float | None = None) -> int:
+        """One command frame; `seq` repeats an earlier frame (the node runs a repeated seq once);
+        `width` (m): where an OPEN takes the jaws (None, or wider than the wire carries: fully
+        open)."""
         if seq is None:
             with self._lock:
                 self._seq = (self._seq + 1) % 256
                 seq = self._seq
-        msg = self.codec.encode(node, "CMD", Command=command, ForcePct=int(force_pct), Seq=seq)
+        msg = self.codec.encode(node, "CMD", Command=command, ForcePct=int(force_pct), Seq=seq,
+                                Width=wire_width_mm(width))
         try:
             self.bus.send(msg, timeout=0.1)
         except can.CanError as exc:
@@ -127,22 +147,24 @@ class EndEffectorClient:
         return seq
 
     def execute(self, node: str, command: str, done: set[str], timeout: float, force_pct: int = 50,
-                fail: dict[str, str] | None = None, wide: float | None = None) -> GripperState:
+                fail: dict[str, str] | None = None, wide: float | None = None,
+                width: float | None = None) -> GripperState:
         """Send `command` and wait until the gripper reports one of `done` for it; GripperError otherwise,
         at once when it reports a state of `fail` (state → what that means) for it. `wide` (m): also
         done once it reports OPENING at least this wide.
         A frame the node has not echoed within `RESEND_S` is sent again with the same seq (a frame
-        lost on the bus must not fail the attempt; the node runs a repeated seq only once)."""
+        lost on the bus must not fail the attempt; the node runs a repeated seq only once).
+        `width`: as `send` has it."""
         if not self.alive(node):
             raise GripperError(f"{node} gripper: node lost (no heartbeat for {self.heartbeat_timeout:.2f} s)")
-        seq = self.send(node, command, force_pct)
+        seq = self.send(node, command, force_pct, width=width)
         t_sent = time.monotonic()
         deadline = t_sent + timeout
         with self._lock:
             while True:
                 g = self.grippers[node]
                 if g.seq_echo != seq and time.monotonic() - t_sent >= self.RESEND_S:
-                    self.send(node, command, force_pct, seq=seq)
+                    self.send(node, command, force_pct, seq=seq, width=width)
                     self.resent += 1
                     t_sent = time.monotonic()
                 if g.seq_echo == seq and (g.state in done or (wide is not None and g.state == "OPENING"
@@ -167,10 +189,19 @@ class EndEffectorClient:
             raise GripperError(f"{node} gripper closed on nothing")
         return s
 
-    def open(self, node: str, timeout: float = 2.0, clear: float | None = None) -> GripperState:
-        """Open the jaws; `clear` (m): return as soon as they are this wide on the way (what they
-        held is free of them), not only once fully open."""
-        return self.execute(node, "OPEN", {"OPEN"}, timeout, wide=clear)
+    def open(self, node: str, timeout: float = 2.0, clear: float | None = None,
+             width: float | None = None) -> GripperState:
+        """Open the jaws, fully or to `width` (m, `send`); `clear` (m): return as soon as they are
+        this wide on the way (what they held is free of them), not only once open."""
+        return self.execute(node, "OPEN", {"OPEN"}, timeout, wide=clear, width=width)
+
+    def preshape(self, node: str, width: float) -> None:
+        """Send the jaws to `width` (m) round what they are to close on, without waiting: they
+        move while the arm does, and a CLOSE closes from wherever they are (a frame lost on the
+        bus leaves them wider, not closed)."""
+        if not self.alive(node):
+            raise GripperError(f"{node} gripper: node lost (no heartbeat for {self.heartbeat_timeout:.2f} s)")
+        self.send(node, "OPEN", width=width)
 
     def detach(self, timeout: float = 3.0) -> GripperState:
         """Twist the held fruit off; a fruit that slips out of the jaws on the way (they close on
