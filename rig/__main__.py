@@ -114,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
                         "started": round(time.time() - (now - clock.since), 3)}  # unix s
                 if args.truss:
                     line["truss"] = rig.truss_tally()
+                    line["closes"] = rig.truss_events.get("closes", [])  # each close of the jaws, what it met
+                    line["detached"] = rig.truss_events.get("detached", [])  # each pedicel that broke, and how
                 if timed_out and dev >= AT_HOME_RAD and args.home_on_timeout:
                     line["operator_homed"] = True
                     rig.emu.left.teleport(home[:6])

@@ -218,10 +218,12 @@ class SimulatedRig:
                 ev[f"{g}_closed_on"] = kind
                 if g == "tomato":
                     ev["moved_before_close_m"] = round(moved, 4)
+                self._log_close(g, kind, tcp[g][:3, 3], node)
             elif node.state == "CLOSED_EMPTY":
                 ev[f"{g}_closed_on"] = None
                 if g == "tomato":
                     ev["moved_before_close_m"] = round(ph.fruit_displacement(target), 4)
+                self._log_close(g, None, tcp[g][:3, 3], node)
         widths = {g: self.grippers[g].width for g in ("tomato", "branch")}
         tw = ev.get("twist", 0.0)
         ph.step(tcp, widths, max(dt, ph.dt), twist={"tomato": tw}, pull={"tomato": PULL_M * tw / TWIST_RAD})
@@ -237,6 +239,14 @@ class SimulatedRig:
         if target in ph.detached and not ev.get("detached_at"):
             ev["detached_at"] = tg.state
         held = ph.holding("tomato")
+        logged = ev.setdefault("detached", [])
+        for k in sorted(ph.detached - {d["fruit"] for d in logged}):
+            # each pedicel that broke: what each gripper was doing, how far its jaws were from it
+            pos = ph.fruit_pose(k)[0]
+            logged.append({"fruit": k, "in_hand": held == f"fruit:{k}",
+                           **{f"{g}_state": self.grippers[g].state for g in ("tomato", "branch")},
+                           **{f"{g}_m": round(float(np.linalg.norm(tcp[g][:3, 3] - pos)), 4)
+                              for g in ("tomato", "branch")}})
         for k in ph.detached:
             if held == f"fruit:{k}" and k not in self.picked_fruits:
                 self.picked_fruits.append(k)  # its pedicel broke with it in the hand
@@ -247,6 +257,23 @@ class SimulatedRig:
             ev["peduncle_deflection_max_m"] = round(max(ev.get("peduncle_deflection_max_m", 0.0),
                                                         ph.peduncle_deflection()), 4)
         self.truss_cpu_s += time.thread_time() - t_cpu  # the physics' share of this thread's CPU time
+
+    def _log_close(self, gripper: str, kind: str | None, centre: np.ndarray, node: GripperNode) -> None:
+        """One line of the scene's `truss_events["closes"]`: what `gripper`'s jaws closed on, the
+        width they closed from (m), and the nearest fruit still on the truss, how far (m) its
+        centre lay from the jaws' centre `centre` (tomato gripper; for a close on nothing this
+        tells a miss from a fruit pushed out)."""
+        ph = self.physics
+        line: dict = {"gripper": gripper, "on": kind,
+                      "from_m": round(node.closed_from[-1], 4) if node.closed_from else None}
+        if gripper == "tomato":
+            left = [i for i in range(len(ph.truss.fruits)) if i not in ph.detached]
+            if left:
+                d = {i: float(np.linalg.norm(ph.fruit_pose(i)[0] - centre)) for i in left}
+                k = min(d, key=d.get)
+                line.update({"nearest_fruit": k, "nearest_fruit_m": round(d[k], 4),
+                             "target_m": round(d.get(ph.truss.target, float("nan")), 4)})
+        self.truss_events.setdefault("closes", []).append(line)
 
     def truss_tally(self) -> dict | None:
         """What became of the truss's fruits (None: no truss): ripe ones on it, picked (ripe and
