@@ -243,7 +243,9 @@ class SimulatedRig:
         for k in sorted(ph.detached - {d["fruit"] for d in logged}):
             # each pedicel that broke: what each gripper was doing, how far its jaws were from it
             pos = ph.fruit_pose(k)[0]
-            logged.append({"fruit": k, "in_hand": held == f"fruit:{k}",
+            why = next((b for b in ph.breaks if b["fruit"] == k), {})
+            logged.append({"fruit": k, "in_hand": held == f"fruit:{k}", **{w: why[w] for w in ("pull", "bend", "pads_on_it")
+                                                                          if w in why},
                            **{f"{g}_state": self.grippers[g].state for g in ("tomato", "branch")},
                            **{f"{g}_m": round(float(np.linalg.norm(tcp[g][:3, 3] - pos)), 4)
                               for g in ("tomato", "branch")}})

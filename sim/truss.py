@@ -157,6 +157,9 @@ class TrussPhysics:
         self._tcp_pos: dict[str, np.ndarray] = {}  # m, the last step's TCP position per gripper
         self.grasps: dict[str, _Grasp] = {}
         self.detached: set[int] = set()
+        #: each pedicel that broke: its share of the detach force (pull) and torque (bend) and
+        #: which grippers' pads touched the fruit or its stalk then
+        self.breaks: list[dict] = []
         self.free_fruit: dict[int, int] = {}  # fruit index → its free body once off the plant
         self.slipped: dict[str, bool] = {g: False for g in GRIPPERS}
         self.steps = 0
@@ -605,7 +608,15 @@ class TrussPhysics:
             spring = torque[j] + self.damping[j] * np.asarray(states[j][1])
             dm = float(np.linalg.norm(spring - self._bias[j]))
             if self._force_lp[k] / t.detach_force + dm / t.detach_torque >= 1.0:
+                self.breaks.append({"fruit": k, "pull": round(self._force_lp[k] / t.detach_force, 3),
+                                    "bend": round(dm / t.detach_torque, 3), "pads_on_it": self._pads_on(k)})
                 self._detach(k)
+
+    def _pads_on(self, k: int) -> list[str]:
+        """The grippers whose pads touch fruit k, or its stalk, now."""
+        links = (self.fruit_link[k], self.knuckle_link[k])
+        return sorted(g for g, pair in self.pads.items() for pad in pair
+                      if any(c[4] in links for c in p.getContactPoints(pad, self.body, physicsClientId=self.cid)))
 
     def _detach(self, k: int) -> None:
         """The pedicel of fruit k breaks: the fruit goes on as a free body."""
