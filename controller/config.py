@@ -231,9 +231,8 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
                                       "trained joint step from where the last one left the joints: the policy's "
                                       "own path, walked faster (at most the arms' 180 deg/s with "
                                       "safety.max_joint_step_deg and rates.loop_hz)", rng(1, 6)),
-        "preshape_jaws": Key(bool, True, "each approach takes the jaws to the fruit's or the peduncle's width and "
-                             "1.5 cm each side, not wide open, while the arms move: the close that follows is "
-                             "shorter"),
+        "preshape_jaws": Key(bool, True, "each approach takes the tomato jaws to the fruit's width and 1.5 cm each "
+                             "side, not wide open, while the arms move: the close that follows is shorter"),
         "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin and home "
                                   "(deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
     },

@@ -90,8 +90,8 @@ class HarvestConfig:
     #: the goal hint goes around the plant the look's depth cloud shows (controller/route.py;
     #: config `harvest.route`; policies whose observation has the goal hint)
     route: bool = True
-    #: each approach takes the jaws it closes to a width round what they are to hold
-    #: (`preshape_width`; config `harvest.preshape_jaws`), not wide open: the close is shorter
+    #: each approach takes the tomato jaws to a width round the fruit (`preshape_width`; config
+    #: `harvest.preshape_jaws`), not wide open: the close is shorter
     preshape_jaws: bool = True
     rate_hz: float = DEFAULT_TASK.rate_hz
     realtime: bool = False
@@ -122,18 +122,16 @@ class Attempt:
     trace: list = field(default_factory=list)  # measured joints during the approach (rad)
 
 
-#: m: how far the pre-shaped jaws stand off what they are to close on, each side (the TCP's
-#: close-in radius, 1 cm, and the perception's error on the fruit's radius)
+#: m: how far the pre-shaped tomato jaws stand off the fruit, each side (the TCP's close-in
+#: radius, 1 cm, and the perception's error on the fruit's radius)
 PRESHAPE_MARGIN_M = 0.015
-#: m: the thickest peduncle the branch jaws are pre-shaped for (ApproachLimits: 8-15 mm)
-PEDUNCLE_MAX_M = 0.015
 
 
-def preshape_width(gripper: str, tomato_radius: float) -> float:
-    """The jaw width (m) an approach pre-shapes `gripper` to: the fruit's diameter (from
-    `tomato_radius`, m) or the thickest peduncle's, and `PRESHAPE_MARGIN_M` each side."""
-    held = 2.0 * float(tomato_radius) if gripper == "tomato" else PEDUNCLE_MAX_M
-    return held + 2.0 * PRESHAPE_MARGIN_M
+def preshape_width(tomato_radius: float) -> float:
+    """The jaw width (m) an approach pre-shapes the tomato gripper to: the fruit's diameter (from
+    `tomato_radius`, m) and `PRESHAPE_MARGIN_M` each side. (The branch jaws stay wide open: pads
+    narrowed round the peduncle met the fruits that hang beside the hold, and closed on one.)"""
+    return 2.0 * float(tomato_radius) + 2.0 * PRESHAPE_MARGIN_M
 
 
 def thinned(points: list[np.ndarray], speed: float, period: float) -> list[np.ndarray]:
@@ -626,11 +624,11 @@ class Harvester:
 
     def _ready_jaws(self, gripper: str, target: Target) -> None:
         """`gripper`'s jaws ready for the approach: jaws that are not open (holding, closed,
-        faulted) are opened before the arms move; open ones are sent to `preshape_width` round
-        what they are to close on (`cfg.preshape_jaws`) and move while the arms do, or, without
-        it, waited for until wide open (still opening from the last drop or release)."""
+        faulted) are opened before the arms move; the tomato gripper's open ones are sent to
+        `preshape_width` round the fruit (`cfg.preshape_jaws`) and move while the arms do; others
+        are waited for until wide open (still opening from the last drop or release)."""
         st = self.grippers.state(gripper).state
-        width = preshape_width(gripper, target.tomato_radius) if self.cfg.preshape_jaws else None
+        width = preshape_width(target.tomato_radius) if self.cfg.preshape_jaws and gripper == "tomato" else None
         if st not in ("OPEN", "OPENING") or (width is None and st != "OPEN"):
             self._gripper(lambda: self.grippers.open(gripper, width=width))
         elif width is not None:

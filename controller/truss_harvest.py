@@ -408,8 +408,8 @@ class TrussHarvester(Harvester):
         """Walk recorded joint `points` back: at the approach's own pace (`gentle`: one policy step a
         cycle, a fruit in hand) while `arm`'s TCP is within `NEAR_PLANT_M` of where it starts, or
         of `origin` (m) when given (where the fruit was picked, before the retreat): among the
-        leaves around the truss, where a faster walk cuts the recorded path's corners and brushes
-        them; then at `cfg.return_speed`; `watch`
+        leaves and the truss's other fruits, where a faster walk cuts the recorded path's corners
+        and brushes them; then at `cfg.return_speed`; `watch`
         as `Harvester._follow` has it, over the whole way (`left` counts the points still to send
         on both parts). One walk: the arms do not stop between the parts; `smoother`: the one a
         walk before this left moving (`Harvester._follow`)."""

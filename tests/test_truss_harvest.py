@@ -247,12 +247,12 @@ def test_a_truss_harvest_on_the_rig_picks_and_brings_both_arms_home():
         q = rig.emu.shared.q
         assert np.abs(q - DEFAULT_MODEL.home_dual()).max() < np.radians(2.0)
         assert rig.grippers["branch"].state == "OPEN" and rig.grippers["tomato"].state == "OPEN"
-        # both jaws closed from where the approach pre-shaped them, not from wide open (this
-        # scene's fruit is too big for that: the tomato jaws were as wide as they open)
+        # the tomato jaws closed from where the approach pre-shaped them (this scene's fruit is too
+        # big for less than wide open), the branch jaws from wide open
         target = res.fruits[0].target
         assert rig.grippers["tomato"].closed_from == [
-            pytest.approx(min(preshape_width("tomato", target["tomato_radius"]), OPEN_WIDTH), abs=2e-3)]
-        assert rig.grippers["branch"].closed_from == [pytest.approx(preshape_width("branch", 0.0), abs=2e-3)]
+            pytest.approx(min(preshape_width(target["tomato_radius"]), OPEN_WIDTH), abs=2e-3)]
+        assert rig.grippers["branch"].closed_from == [pytest.approx(OPEN_WIDTH, abs=2e-3)]
     finally:
         rig.close()
 
