@@ -106,9 +106,16 @@ class FakeGrippers:
         self.calls.append(("detach", "tomato"))
         self.states["tomato"] = "DETACHED"
 
-    def open(self, node: str, timeout: float = 2.0, clear: float | None = None) -> None:
+    def open(self, node: str, timeout: float = 2.0, clear: float | None = None, width: float | None = None) -> None:
         self.calls.append(("open", node))
         self.states[node] = "OPEN"
+
+    def preshape(self, node: str, width: float) -> None:
+        self.calls.append(("preshape", node))
+
+    def send(self, node: str, command: str, **_) -> int:
+        self.calls.append((command.lower(), node))
+        return 0
 
     def state(self, node: str):
         return types.SimpleNamespace(state=self.states[node], width=0.12 if self.states[node] == "OPEN" else 0.01)
@@ -303,8 +310,9 @@ def test_a_harvest_runs_every_state_and_returns_home():
     assert att.outcome == "success", (att.failure_state, att.failure_cause)
     assert list(att.timings) == ["PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE", "PICK", "RETREAT", "RELEASE", "HOME"]
     assert att.tomato_arm == "left"
-    assert grippers.calls == [("close", "branch"), ("close", "tomato"), ("detach", "tomato"), ("open", "branch"),
-                              ("open", "tomato")]
+    # the approach pre-shapes the tomato jaws round the fruit; the branch jaws stay wide open
+    assert grippers.calls == [("preshape", "tomato"), ("close", "branch"), ("close", "tomato"), ("detach", "tomato"),
+                              ("open", "branch"), ("open", "tomato")]
     assert np.abs(arms.joints() - HOME).max() < math.radians(0.5)
     assert h.state == "IDLE"
 
