@@ -629,10 +629,10 @@ class Harvester:
         are waited for until wide open (still opening from the last drop or release)."""
         st = self.grippers.state(gripper).state
         width = preshape_width(target.tomato_radius) if self.cfg.preshape_jaws and gripper == "tomato" else None
-        if st not in ("OPEN", "OPENING") or (width is None and st != "OPEN"):
-            self._gripper(lambda: self.grippers.open(gripper, width=width))
-        elif width is not None:
+        if width is not None and st in ("OPEN", "OPENING"):
             self._gripper(lambda: self.grippers.preshape(gripper, width))
+        elif st != "OPEN":
+            self._gripper(lambda: self.grippers.open(gripper, width=width))
 
     def _follow(self, points: list[np.ndarray], state_name: str, speed: float | None = None,
                 watch: Callable[[np.ndarray, int], None] | None = None, gentle: bool = False,

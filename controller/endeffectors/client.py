@@ -119,6 +119,11 @@ class EndEffectorClient:
             return GripperState(g.state, g.object, g.width, g.force, g.seq_echo, g.fault, g.status_stamp,
                                 g.heartbeat_stamp, g.heartbeats)
 
+    def _check_alive(self, node: str) -> None:
+        """GripperError unless `node`'s heartbeat is recent."""
+        if not self.alive(node):
+            raise GripperError(f"{node} gripper: node lost (no heartbeat for {self.heartbeat_timeout:.2f} s)")
+
     def wait_alive(self, timeout: float = 1.0) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -155,8 +160,7 @@ class EndEffectorClient:
         A frame the node has not echoed within `RESEND_S` is sent again with the same seq (a frame
         lost on the bus must not fail the attempt; the node runs a repeated seq only once).
         `width`: as `send` has it."""
-        if not self.alive(node):
-            raise GripperError(f"{node} gripper: node lost (no heartbeat for {self.heartbeat_timeout:.2f} s)")
+        self._check_alive(node)
         seq = self.send(node, command, force_pct, width=width)
         t_sent = time.monotonic()
         deadline = t_sent + timeout
@@ -199,8 +203,7 @@ class EndEffectorClient:
         """Send the jaws to `width` (m) round what they are to close on, without waiting: they
         move while the arm does, and a CLOSE closes from wherever they are (a frame lost on the
         bus leaves them wider, not closed)."""
-        if not self.alive(node):
-            raise GripperError(f"{node} gripper: node lost (no heartbeat for {self.heartbeat_timeout:.2f} s)")
+        self._check_alive(node)
         self.send(node, "OPEN", width=width)
 
     def detach(self, timeout: float = 3.0) -> GripperState:
