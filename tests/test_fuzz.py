@@ -15,7 +15,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from hypothesis import Phase, find, given, settings
+from hypothesis import Phase, example, find, given, settings
 from hypothesis import strategies as st
 
 from controller.config import SCHEMA, ConfigError, load_config
@@ -291,11 +291,14 @@ def expected_config(data: dict, base: Path) -> tuple[dict, set[str]]:
     return cfg, bad
 
 
-def endpoints_clash(cfg: dict) -> bool:
-    """The rule between keys: the four arm endpoints (host, port), hosts case-insensitive, are distinct."""
+def keys_clash(cfg: dict) -> bool:
+    """The rules between keys, broken: the four arm endpoints (host, port), hosts
+    case-insensitive, are not distinct, or the approach's policy steps a cycle × the joint step ×
+    the loop rate drive a joint faster than the arms' rated 180 deg/s."""
     ends = [(cfg["arms"][a]["host"].lower(), cfg["arms"][a][k]) for a in ("left", "right")
             for k in ("command_port", "state_port")]
-    return len(set(ends)) < len(ends)
+    pace = cfg["harvest"]["policy_steps_per_cycle"] * cfg["safety"]["max_joint_step_deg"] * cfg["rates"]["loop_hz"]
+    return len(set(ends)) < len(ends) or pace > 180.0 + 1e-9
 
 
 def problem_key(problem: str) -> str:
@@ -319,11 +322,11 @@ def test_config_parser_gives_problems_not_tracebacks(tmp_path_factory, text):
             assert len(exc.problems) == 1 and "not valid TOML" in exc.problems[0]
         else:
             want, bad = expected_config(data, ROOT)
-            assert bad or endpoints_clash(want), f"a valid config refused: {exc.problems}"
+            assert bad or keys_clash(want), f"a valid config refused: {exc.problems}"
         return
     assert data is not None, "text that is not TOML accepted"
     want, bad = expected_config(data, ROOT)
-    assert not bad and not endpoints_clash(want) and cfg == want
+    assert not bad and not keys_clash(want) and cfg == want
 
 
 def toml_value(v) -> str:
@@ -370,6 +373,8 @@ def test_good_config_values_differ_from_the_defaults():
 
 @settings(max_examples=300, deadline=None)
 @given(config_entries())
+@example(given_values={"rates.loop_hz": 125})  # 2 steps of 1 deg at 125 Hz: faster than the arms' rating
+@example(given_values={"rates.loop_hz": 90})  # 180 deg/s: just within it
 def test_config_parser_accepts_exactly_the_schema(tmp_path_factory, given_values):
     """TOML of schema keys (and a few unknown ones) with values of every type: accepted exactly
     when every value fits its key, then with those values and the defaults; else one problem per
@@ -390,11 +395,12 @@ def test_config_parser_accepts_exactly_the_schema(tmp_path_factory, given_values
         if bad:  # the keys' own problems are reported (the rules between keys only when there are none)
             assert {problem_key(p) for p in exc.problems} == bad, exc.problems
         else:
-            assert endpoints_clash(want), f"refused {text!r}: {exc.problems}"
-            assert all(problem_key(p).startswith(("arms.left", "arms.right")) for p in exc.problems), exc.problems
+            assert keys_clash(want), f"refused {text!r}: {exc.problems}"
+            assert all(problem_key(p).startswith(("arms.left", "arms.right", "harvest.policy_steps_per_cycle"))
+                       for p in exc.problems), exc.problems
         return
     assert not bad, f"accepted {text!r} though {sorted(bad)} are wrong"
-    assert not endpoints_clash(want), f"accepted {text!r} though two arm endpoints are the same"
+    assert not keys_clash(want), f"accepted {text!r} though it breaks a rule between keys"
     assert cfg == want
 
 
@@ -556,7 +562,7 @@ def test_the_strategies_reach_the_accepting_paths():
     scene_changes = st.dictionaries(st.sampled_from(SCENE_KEYS), scene_values, min_size=1, max_size=5)
     find(scene_changes, lambda c: "obstacles" in c and parses(Scene.from_dict, changed_scene(c)), settings=quick)
     find(config_entries(min_size=3), lambda g: not expected_config(_as_tables(g), ROOT)[1]
-         and not endpoints_clash(expected_config(_as_tables(g), ROOT)[0]), settings=quick)
+         and not keys_clash(expected_config(_as_tables(g), ROOT)[0]), settings=quick)
     find(st.lists(_record.map(json.dumps), min_size=2, max_size=6), lambda ls: all(map(valid_record, ls)), settings=quick)
 
 
