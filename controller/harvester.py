@@ -649,8 +649,9 @@ class Harvester:
         if not points:
             return smoother
         period = 1.0 / self.cfg.rate_hz
-        limits = approach_smoothing(1 if gentle else self.cfg.approach.policy_steps)
-        if speed is not None:
+        if speed is None:  # the approach's own smoothing: its recorded points, one a cycle
+            limits = approach_smoothing(1 if gentle else self.cfg.approach.policy_steps)
+        else:
             speed = min(speed, DEFAULT_MODEL.arm.max_joint_speed)
             limits = {"v_max": speed}
             points = thinned(points, speed, period)

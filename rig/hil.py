@@ -243,9 +243,8 @@ class SimulatedRig:
         for k in sorted(ph.detached - {d["fruit"] for d in logged}):
             # each pedicel that broke: what each gripper was doing, how far its jaws were from it
             pos = ph.fruit_pose(k)[0]
-            why = next((b for b in ph.breaks if b["fruit"] == k), {})
-            logged.append({"fruit": k, "in_hand": held == f"fruit:{k}", **{w: why[w] for w in ("pull", "bend", "pads_on_it")
-                                                                          if w in why},
+            why = next((b for b in ph.breaks if b["fruit"] == k), {"fruit": k})  # pull, bend, pads_on_it
+            logged.append({**why, "in_hand": held == f"fruit:{k}",
                            **{f"{g}_state": self.grippers[g].state for g in ("tomato", "branch")},
                            **{f"{g}_m": round(float(np.linalg.norm(tcp[g][:3, 3] - pos)), 4)
                               for g in ("tomato", "branch")}})
@@ -273,8 +272,9 @@ class SimulatedRig:
             if left:
                 d = {i: float(np.linalg.norm(ph.fruit_pose(i)[0] - centre)) for i in left}
                 k = min(d, key=d.get)
+                t = ph.truss.target  # None once the scene's target is off the truss (strict JSON: no NaN)
                 line.update({"nearest_fruit": k, "nearest_fruit_m": round(d[k], 4),
-                             "target_m": round(d.get(ph.truss.target, float("nan")), 4)})
+                             "target_m": round(d[t], 4) if t in d else None})
         self.truss_events.setdefault("closes", []).append(line)
 
     def truss_tally(self) -> dict | None:
