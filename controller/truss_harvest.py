@@ -454,12 +454,17 @@ class TrussHarvester(Harvester):
         t0 = time.monotonic()
         self.state = "RELEASE"
         self.on_status("RELEASE")
-        self._gripper(lambda: self.grippers.open("branch"))  # wide open: the truss's fruits hang about the hold
+        # the arm backs out once the jaws are clear of the peduncle; they go on opening on the way
+        # (it came in with them wide open, so what else lies between them is met only later)
+        self._open_clear("branch", self.grippers.state("branch").width)
         q, _, _ = self._joints()
         tomato_arm = res.fruits[-1].tomato_arm  # the first fruit may have taken tries
         branch_arm = other_arm(tomato_arm)
         here = _half(q, tomato_arm)
-        back = [_joined(_half(p, branch_arm), branch_arm, here) for p in reversed(branch_path)]
+        # the approach's pace, less the cycles the branch arm stood still in (waiting for the
+        # other arm, the hold): walked one a cycle, it would stand still there again
+        back = paced([_joined(_half(p, branch_arm), branch_arm, here) for p in reversed(branch_path)],
+                     self.builder.task.dq_max * self.cfg.approach.policy_steps)
         self.state = "HOME"
         self.on_status("HOME")
         self._walk_back(back, "HOME", branch_arm)
