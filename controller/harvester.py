@@ -34,6 +34,7 @@ from controller.safety import SafetyLimits, Status
 from controller.smoothing import Smoother
 from controller.task import DEFAULT_TASK, assign_arms
 from controller.tracking import TargetTracker, TrackingLimits
+from controller.twist import twist_way
 
 log = logging.getLogger("controller.harvester")
 
@@ -278,10 +279,10 @@ class Harvester:
         self.attempt, self.attempt_started = att, time.time()  # read by the live status (unix s)
         path: list[np.ndarray] = []  # commanded joints from home, filled as the approach streams them
         try:
-            self._reach(att, path)
+            target = self._reach(att, path)
             t0 = self._enter("PICK", att)
             self._gripper(lambda: self.grippers.close_on_object("tomato", timeout=2.0))
-            self._gripper(lambda: self.grippers.detach(timeout=self.cfg.timeouts["PICK"]))
+            self._detach(att, target)
             self._leave("PICK", t0, att)
             back = paced(list(reversed(path)), self.builder.task.dq_max)  # the fruit in hand: one step a cycle
             t0 = self._enter("RETREAT", att)
@@ -340,6 +341,17 @@ class Harvester:
             raise AttemptFailed(state, "stop requested")
         if self.home_requested:
             raise AttemptFailed(state, HOME_CAUSE)
+
+    def _detach(self, att: Attempt, target: Target) -> None:
+        """DETACH the fruit in the tomato jaws, the wrist turned the way whose swing keeps it
+        farthest from the truss's other fruits as the look saw them (`controller.twist`; the
+        attempt's phases["twist"] says which)."""
+        q, _, _ = self._joints()
+        k = 0 if att.tomato_arm == "left" else 1
+        tcp = self.kin.tcp(att.tomato_arm, q[6 * k: 6 * k + 6])
+        way = twist_way(tcp[:3, 2], tcp[:3, 3], target.tomato_radius, target.details.get("truss_fruits", []))
+        att.phases["twist"] = way
+        self._gripper(lambda: self.grippers.detach(timeout=self.cfg.timeouts["PICK"], twist=way))
 
     def _gripper(self, fn) -> None:
         try:

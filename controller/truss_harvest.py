@@ -39,7 +39,7 @@ from controller.drivers import DriverError
 from controller.endeffectors.client import GripperError
 from controller.harvester import Attempt, AttemptFailed, Harvester, backout_path, paced, thinned
 from controller.lookahead import LookAhead
-from controller.perception import NoTarget
+from controller.perception import NoTarget, Target
 from controller.robot_model import DEFAULT_MODEL
 from controller.smoothing import Smoother
 from controller.task import other_arm
@@ -163,7 +163,7 @@ class TrussHarvester(Harvester):
             try:
                 target = self._reach(first, branch_path)
                 self._region = truss_region(target)
-                self._pick_and_bin(first, branch_path)
+                self._pick_and_bin(first, target, branch_path)
                 first.outcome = "success"
                 break
             except AttemptFailed as exc:
@@ -218,7 +218,7 @@ class TrussHarvester(Harvester):
                 self._approach(att, nxt, path, held=branch_arm if self.cfg.stabilize else None)
                 self._check_holding()
                 memory = _less(nxt.details.get("truss_fruits", memory), nxt.tomato_center)
-                self._pick_and_bin(att, path)
+                self._pick_and_bin(att, nxt, path)
                 att.outcome = "success"
             except AttemptFailed as exc:
                 self._ahead = None  # a look taken before the failure shows the truss as it was
@@ -367,12 +367,12 @@ class TrussHarvester(Harvester):
         if st != "HOLDING":
             raise AttemptFailed("APPROACH", f"the branch hold is lost (gripper {st})")
 
-    def _pick_and_bin(self, att: Attempt, path: list[np.ndarray]) -> None:
-        """PICK, RETREAT (the last `retreat_steps` of `path` walked back), then BIN: the tomato
-        arm alone back along the rest of its path to the bin, where the fruit is let go."""
+    def _pick_and_bin(self, att: Attempt, target: Target, path: list[np.ndarray]) -> None:
+        """PICK `target`, RETREAT (the last `retreat_steps` of `path` walked back), then BIN: the
+        tomato arm alone back along the rest of its path to the bin, where the fruit is let go."""
         t0 = self._enter("PICK", att)
         self._gripper(lambda: self.grippers.close_on_object("tomato", timeout=2.0))
-        self._gripper(lambda: self.grippers.detach(timeout=self.cfg.timeouts["PICK"]))
+        self._detach(att, target)
         self._leave("PICK", t0, att)
         arm = att.tomato_arm
         q, _, _ = self._joints()

@@ -1,7 +1,8 @@
 """Firmware stand-ins for the two grippers on the CAN bus (python-can; messages from the DBC).
 
 Each node runs its own thread: status every 20 ms, heartbeat every 100 ms, jaws moving at a
-finite speed (an OPEN with a Width takes them to it, narrower or wider, without gripping),
+finite speed (an OPEN with a Width takes them to it, narrower or wider, without gripping; a
+DETACH's Twist says which way the wrist turns),
 force building up on an object. It decodes with cantools directly (not the
 controller's client code). Faults on request: `stall` (the next close stops half-way and
 reports STALL), `mute_heartbeat`, `ignore_commands`, `overtemp`.
@@ -50,6 +51,7 @@ class GripperNode:
         self._t0 = time.monotonic()
         self.commands: list[str] = []
         self.closed_from: list[float] = []  # m: the width each CLOSE began at
+        self.twist = 1  # the way the last DETACH turns the wrist about the approach axis (right hand: +1)
 
     def start(self) -> "GripperNode":
         threading.Thread(target=self._rx, name=f"gripper-{self.node}-rx", daemon=True).start()
@@ -85,10 +87,12 @@ class GripperNode:
                 sig = self.m_cmd.decode(bytes(msg.data), decode_choices=True)
             except Exception:
                 continue  # a malformed frame is ignored, as a CAN node would
-            self._command(str(sig["Command"]), int(sig["ForcePct"]), int(sig["Seq"]), float(sig["Width"]) / 1000.0)
+            self._command(str(sig["Command"]), int(sig["ForcePct"]), int(sig["Seq"]), float(sig["Width"]) / 1000.0,
+                          -1 if int(sig["Twist"]) else 1)
 
-    def _command(self, cmd: str, force_pct: int, seq: int, width: float = 0.0) -> None:
-        """Run one command; `width` (m): where an OPEN takes the jaws (0: fully open)."""
+    def _command(self, cmd: str, force_pct: int, seq: int, width: float = 0.0, twist: int = 1) -> None:
+        """Run one command; `width` (m): where an OPEN takes the jaws (0: fully open); `twist`
+        (+1 | -1): the way a DETACH turns the wrist about the approach axis (right hand: +1)."""
         with self._lock:
             if seq == self.seq and self.commands and self.commands[-1] == cmd:
                 return  # the client repeated a frame it saw no echo of: already done, echoed again
@@ -113,7 +117,7 @@ class GripperNode:
                 self.open_to = min(width, OPEN_WIDTH) if width > 0 else OPEN_WIDTH
             elif cmd == "DETACH":
                 if self.node == "tomato" and self.state == "HOLDING":
-                    self.state = "DETACHING"
+                    self.state, self.twist = "DETACHING", twist
                     self._detach_until = time.monotonic() + self.detach_time
             elif cmd == "STOP":
                 self.goal = "STOP"

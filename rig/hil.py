@@ -226,7 +226,8 @@ class SimulatedRig:
                 self._log_close(g, None, tcp[g][:3, 3], node)
         widths = {g: self.grippers[g].width for g in ("tomato", "branch")}
         tw = ev.get("twist", 0.0)
-        ph.step(tcp, widths, max(dt, ph.dt), twist={"tomato": tw}, pull={"tomato": PULL_M * tw / TWIST_RAD})
+        # the wrist turns the way the DETACH said (the firmware's `twist`), and draws back meanwhile
+        ph.step(tcp, widths, max(dt, ph.dt), twist={"tomato": tg.twist * tw}, pull={"tomato": PULL_M * tw / TWIST_RAD})
         if ph.slipped["tomato"]:
             ev["slipped"] = True
         for g in ("tomato", "branch"):  # a grasp the physics let go of: the jaws close on empty

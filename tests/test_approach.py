@@ -96,14 +96,16 @@ class FakeArm(ArmDriver):
 class FakeGrippers:
     def __init__(self) -> None:
         self.calls: list[tuple[str, str]] = []
+        self.twists: list[int] = []  # each DETACH's way
         self.states = {"tomato": "OPEN", "branch": "OPEN"}
 
     def close_on_object(self, node: str, timeout: float = 2.0, **_) -> None:
         self.calls.append(("close", node))
         self.states[node] = "HOLDING"
 
-    def detach(self, timeout: float = 3.0) -> None:
+    def detach(self, timeout: float = 3.0, twist: int = 1) -> None:
         self.calls.append(("detach", "tomato"))
+        self.twists.append(twist)
         self.states["tomato"] = "DETACHED"
 
     def open(self, node: str, timeout: float = 2.0, clear: float | None = None, width: float | None = None) -> None:
@@ -313,6 +315,7 @@ def test_a_harvest_runs_every_state_and_returns_home():
     # the approach pre-shapes the tomato jaws round the fruit; the branch jaws stay wide open
     assert grippers.calls == [("preshape", "tomato"), ("close", "branch"), ("close", "tomato"), ("detach", "tomato"),
                               ("open", "branch"), ("open", "tomato")]
+    assert grippers.twists == [1] and att.phases["twist"] == 1  # no other fruit seen: the positive way
     assert np.abs(arms.joints() - HOME).max() < math.radians(0.5)
     assert h.state == "IDLE"
 

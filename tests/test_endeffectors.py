@@ -32,13 +32,13 @@ def rig():
 
 def test_dbc_round_trip_and_strict_ranges():
     c = Codec()
-    msg = c.encode("tomato", "CMD", Command="CLOSE", ForcePct=40, Seq=3, Width=0)
+    msg = c.encode("tomato", "CMD", Command="CLOSE", ForcePct=40, Seq=3, Width=0, Twist=0)
     assert msg.arbitration_id == 0x102
-    assert c.decode(msg) == ("tomato", "CMD", {"Command": "CLOSE", "ForcePct": 40, "Seq": 3, "Width": 0})
+    assert c.decode(msg) == ("tomato", "CMD", {"Command": "CLOSE", "Twist": 0, "ForcePct": 40, "Seq": 3, "Width": 0})
     with pytest.raises(Exception):
-        c.encode("tomato", "CMD", Command="CLOSE", ForcePct=140, Seq=3, Width=0)
+        c.encode("tomato", "CMD", Command="CLOSE", ForcePct=140, Seq=3, Width=0, Twist=0)
     with pytest.raises(Exception):  # every signal of the frame is given
-        c.encode("tomato", "CMD", Command="CLOSE", ForcePct=40, Seq=3)
+        c.encode("tomato", "CMD", Command="CLOSE", ForcePct=40, Seq=3, Width=0)
     with pytest.raises(ValueError):
         c.decode(can.Message(arbitration_id=0x182, data=b"\x01", is_extended_id=False))
     assert c.decode(can.Message(arbitration_id=0x555, data=b"", is_extended_id=False)) is None
@@ -51,7 +51,11 @@ def test_close_detach_release(rig):
     assert s.state == "HOLDING" and abs(s.width - 0.012) < 1e-3 and s.force > 0
     nodes["tomato"].object_width = 0.10
     client.close_on_object("tomato")
-    assert client.detach().state == "DETACHED"
+    assert client.detach().state == "DETACHED" and nodes["tomato"].twist == 1  # the positive way by default
+    client.close_on_object("tomato")
+    assert client.detach(twist=-1).state == "DETACHED" and nodes["tomato"].twist == -1
+    with pytest.raises(ValueError, match="twist"):
+        client.detach(twist=0)
     assert client.open("tomato").state == "OPEN"
     assert client.open("branch").width == pytest.approx(0.12, abs=1e-3)
 

@@ -135,16 +135,19 @@ class EndEffectorClient:
 
     # ------------------------------------------------------------------ commands
     def send(self, node: str, command: str, force_pct: int = 50, seq: int | None = None,
-             width: float | None = None) -> int:
+             width: float | None = None, twist: int = 1) -> int:
         """One command frame; `seq` repeats an earlier frame (the node runs a repeated seq once);
         `width` (m): where an OPEN takes the jaws (None, or wider than the wire carries: fully
-        open)."""
+        open); `twist` (+1 | -1): the way a DETACH turns the wrist about the approach axis (right
+        hand about the tool's z: +1)."""
+        if twist not in (1, -1):
+            raise ValueError(f"twist must be +1 or -1, not {twist!r}")
         if seq is None:
             with self._lock:
                 self._seq = (self._seq + 1) % 256
                 seq = self._seq
         msg = self.codec.encode(node, "CMD", Command=command, ForcePct=int(force_pct), Seq=seq,
-                                Width=wire_width_mm(width))
+                                Width=wire_width_mm(width), Twist=int(twist < 0))
         try:
             self.bus.send(msg, timeout=0.1)
         except can.CanError as exc:
@@ -153,22 +156,22 @@ class EndEffectorClient:
 
     def execute(self, node: str, command: str, done: set[str], timeout: float, force_pct: int = 50,
                 fail: dict[str, str] | None = None, wide: float | None = None,
-                width: float | None = None) -> GripperState:
+                width: float | None = None, twist: int = 1) -> GripperState:
         """Send `command` and wait until the gripper reports one of `done` for it; GripperError otherwise,
         at once when it reports a state of `fail` (state → what that means) for it. `wide` (m): also
         done once it reports OPENING at least this wide.
         A frame the node has not echoed within `RESEND_S` is sent again with the same seq (a frame
         lost on the bus must not fail the attempt; the node runs a repeated seq only once).
-        `width`: as `send` has it."""
+        `width`, `twist`: as `send` has them."""
         self._check_alive(node)
-        seq = self.send(node, command, force_pct, width=width)
+        seq = self.send(node, command, force_pct, width=width, twist=twist)
         t_sent = time.monotonic()
         deadline = t_sent + timeout
         with self._lock:
             while True:
                 g = self.grippers[node]
                 if g.seq_echo != seq and time.monotonic() - t_sent >= self.RESEND_S:
-                    self.send(node, command, force_pct, seq=seq, width=width)
+                    self.send(node, command, force_pct, seq=seq, width=width, twist=twist)
                     self.resent += 1
                     t_sent = time.monotonic()
                 if g.seq_echo == seq and (g.state in done or (wide is not None and g.state == "OPENING"
@@ -206,10 +209,11 @@ class EndEffectorClient:
         self._check_alive(node)
         self.send(node, "OPEN", width=width)
 
-    def detach(self, timeout: float = 3.0) -> GripperState:
-        """Twist the held fruit off; a fruit that slips out of the jaws on the way (they close on
-        empty) fails at once, not at the time-out."""
-        return self.execute("tomato", "DETACH", {"DETACHED"}, timeout,
+    def detach(self, timeout: float = 3.0, twist: int = 1) -> GripperState:
+        """Twist the held fruit off, the wrist turned the `twist` way (+1 | -1, right hand about
+        the approach axis); a fruit that slips out of the jaws on the way (they close on empty)
+        fails at once, not at the time-out."""
+        return self.execute("tomato", "DETACH", {"DETACHED"}, timeout, twist=twist,
                             fail={"CLOSED_EMPTY": "the fruit slipped out", "CLOSING": "the fruit slipped out"})
 
     def reset(self, node: str, timeout: float = 1.0) -> GripperState:

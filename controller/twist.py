@@ -1,0 +1,62 @@
+"""Which way the tomato gripper's wrist twists a held fruit off (a DETACH's `twist`; SI units).
+
+A DETACH turns the wrist `DETACH_TURN_RAD` about the approach axis (the tool's z), about a pivot
+`PIVOT_ABOVE_M` above the top of the held fruit, where its pedicel leaves it: the fruit swings up
+and to one side, about 7 cm for a fruit of 7 cm. Turned one way it sweeps through the truss's
+fruits on that side and can break their pedicels or lose its own grip on them; `twist_way` turns
+it the way whose swing passes farthest from the truss's other fruits, as the last look saw them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+
+#: rad: how far a DETACH turns the wrist (the end effector's datasheet; the rig's gripper turns
+#: the same, `sim.truss.TWIST_RAD`)
+DETACH_TURN_RAD = 1.4
+#: m: the turn's pivot above the held fruit's top (where its pedicel leaves it)
+PIVOT_ABOVE_M = 0.02
+#: points of the swing checked, evenly along the turn
+SWING_POINTS = 6
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def swing(approach: np.ndarray, fruit: np.ndarray, radius: float, way: int) -> np.ndarray:
+    """The held fruit's centre (m, robot frame) along a DETACH's turn the `way` way (+1: right
+    hand about the unit `approach` axis), `SWING_POINTS` × 3, from the fruit at `fruit`, `radius`
+    m, to the end of the turn."""
+    a = np.asarray(approach, float) / max(float(np.linalg.norm(approach)), 1e-9)
+    pivot = np.asarray(fruit, float) + UP * (radius + PIVOT_ABOVE_M)
+    arm = np.asarray(fruit, float) - pivot
+    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    out = []
+    for s in range(1, SWING_POINTS + 1):
+        th = way * DETACH_TURN_RAD * s / SWING_POINTS
+        r = np.eye(3) + math.sin(th) * k + (1.0 - math.cos(th)) * (k @ k)
+        out.append(pivot + r @ arm)
+    return np.array(out)
+
+
+def clearance(path: np.ndarray, radius: float, others: Iterable[dict]) -> float:
+    """The least gap (m) between the held fruit, `radius` m, along `path` (centres, m) and the
+    fruits `others` ({"center", "radius"} m); inf when there are none (negative: they meet)."""
+    gaps = [float(np.min(np.linalg.norm(path - np.asarray(f["center"], float), axis=1))) - radius - float(f["radius"])
+            for f in others]
+    return min(gaps, default=math.inf)
+
+
+def twist_way(approach: np.ndarray, fruit: np.ndarray, radius: float, truss: Iterable[dict]) -> int:
+    """+1 or -1: the way to turn the wrist (right hand about the `approach` axis, robot frame)
+    that keeps the swing of the fruit at `fruit` (m, `radius` m) farthest from the other fruits
+    of `truss` ({"center", "radius"} m; the held one, within half its radius, is left out); +1
+    when both ways are as clear."""
+    fruit = np.asarray(fruit, float)
+    others = [f for f in truss if float(np.linalg.norm(np.asarray(f["center"], float) - fruit)) > radius / 2]
+    if not others:
+        return 1
+    plus = clearance(swing(approach, fruit, radius, 1), radius, others)
+    minus = clearance(swing(approach, fruit, radius, -1), radius, others)
+    return -1 if minus > plus else 1

@@ -1,0 +1,46 @@
+"""Which way a DETACH turns the wrist (controller/twist.py): away from the truss's other fruits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller.twist import DETACH_TURN_RAD, PIVOT_ABOVE_M, swing, twist_way
+
+FORWARD = np.array([1.0, 0.0, 0.0])  # the approach axis: straight ahead, level
+FRUIT = np.array([0.6, 0.0, 0.5])
+R = 0.035
+
+
+def fruit_at(dy: float, dz: float = 0.0, r: float = R) -> dict:
+    return {"center": FRUIT + np.array([0.0, dy, dz]), "radius": r}
+
+
+def test_the_positive_turn_swings_the_fruit_up_to_the_left_of_a_forward_approach():
+    path = swing(FORWARD, FRUIT, R, 1)
+    end = path[-1]
+    assert end[1] > 0.05 and end[2] > FRUIT[2]  # right hand about +x: the hanging fruit goes to +y and up
+    pivot = FRUIT + np.array([0.0, 0.0, R + PIVOT_ABOVE_M])
+    assert np.allclose(np.linalg.norm(path - pivot, axis=1), R + PIVOT_ABOVE_M)  # an arc about the pivot
+    turned = np.arccos((end - pivot) @ (FRUIT - pivot) / (R + PIVOT_ABOVE_M) ** 2)
+    assert turned == pytest.approx(DETACH_TURN_RAD)
+    assert np.allclose(swing(FORWARD, FRUIT, R, -1)[:, 1], -path[:, 1])
+
+
+@pytest.mark.parametrize("truss, way", [
+    ([], 1),                                      # nothing near: the positive way
+    ([fruit_at(0.0)], 1),                         # the held fruit itself is not a neighbour
+    ([fruit_at(0.08)], -1),                       # a fruit on the left: turn right
+    ([fruit_at(-0.08)], 1),                       # on the right: turn left
+    ([fruit_at(0.08), fruit_at(-0.12)], -1),      # both sides: towards the farther one
+    ([fruit_at(0.12), fruit_at(-0.08)], 1),
+    ([fruit_at(0.08), fruit_at(-0.08)], 1),       # as near both ways: the positive way
+])
+def test_the_wrist_turns_away_from_the_nearer_fruits(truss, way):
+    assert twist_way(FORWARD, FRUIT, R, truss) == way
+
+
+def test_the_rig_gripper_turns_as_far_as_the_controller_expects():
+    from sim.truss import TWIST_RAD
+
+    assert TWIST_RAD == DETACH_TURN_RAD
