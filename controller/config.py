@@ -233,8 +233,10 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
                                       "safety.max_joint_step_deg and rates.loop_hz)", rng(1, 6)),
         "preshape_jaws": Key(bool, True, "each approach takes the tomato jaws to the fruit's width and 1.5 cm each "
                              "side, not wide open, while the arms move: the close that follows is shorter"),
-        "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin and home "
-                                  "(deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
+        "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin, a fruit in "
+                                  "hand (deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
+        "home_speed_deg_s": Key(float, 150.0, "truss mode: joint speed of the branch arm's way home once it has let "
+                                "the truss go, its jaws empty (deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
     },
     "tracking": {
         "enabled": Key(bool, False, "re-perceive the targets while the arms approach and steer to the fused estimate "

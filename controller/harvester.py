@@ -86,6 +86,9 @@ class HarvestConfig:
     truss_first_tries: int = 3
     truss_fruit_tries: int = 2
     return_speed: float = math.radians(90)
+    #: truss mode: the joint speed (rad/s, at most the arms' rating) of the branch arm's way home
+    #: once it has let the truss go, its jaws empty (config `harvest.home_speed_deg_s`)
+    home_speed: float = math.radians(150)
     #: truss mode: take the next fruit's look on the way to the bin (controller/lookahead.py)
     look_ahead: bool = True
     #: the goal hint goes around the plant the look's depth cloud shows (controller/route.py;
@@ -315,6 +318,7 @@ class Harvester:
         self._check_interrupt("PERCEIVE")
         t0 = self._enter("ASSIGN", att)
         att.tomato_arm = assign_arms(target.tomato_center, target.branch_point)
+        self.grippers.bind(att.tomato_arm)  # that arm's end effector takes the fruit, the other's the branch
         self._leave("ASSIGN", t0, att)
         self._check_interrupt("ASSIGN")
         self._approach(att, target, path)

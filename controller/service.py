@@ -319,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
                            truss_first_tries=cfg["harvest"]["truss_first_tries"],
                            truss_fruit_tries=cfg["harvest"]["truss_fruit_tries"],
                            return_speed=math.radians(cfg["harvest"]["return_speed_deg_s"]),
+                           home_speed=math.radians(cfg["harvest"]["home_speed_deg_s"]),
                            look_ahead=cfg["harvest"]["look_ahead"], route=cfg["harvest"]["route"],
                            preshape_jaws=cfg["harvest"]["preshape_jaws"],
                            tracking=TrackingLimits.from_config(cfg["tracking"]),

@@ -404,12 +404,13 @@ class TrussHarvester(Harvester):
 
     def _walk_back(self, points: list[np.ndarray], state_name: str, arm: str,
                    watch: Callable[[np.ndarray, int], None] | None = None, gentle: bool = False,
-                   smoother: Smoother | None = None, origin: np.ndarray | None = None) -> None:
+                   smoother: Smoother | None = None, origin: np.ndarray | None = None,
+                   speed: float | None = None) -> None:
         """Walk recorded joint `points` back: at the approach's own pace (`gentle`: one policy step a
         cycle, a fruit in hand) while `arm`'s TCP is within `NEAR_PLANT_M` of where it starts, or
         of `origin` (m) when given (where the fruit was picked, before the retreat): among the
         leaves and the truss's other fruits, where a faster walk cuts the recorded path's corners
-        and brushes them; then at `cfg.return_speed`; `watch`
+        and brushes them; then at `speed` (rad/s; default `cfg.return_speed`); `watch`
         as `Harvester._follow` has it, over the whole way (`left` counts the points still to send
         on both parts). One walk: the arms do not stop between the parts; `smoother`: the one a
         walk before this left moving (`Harvester._follow`)."""
@@ -421,7 +422,7 @@ class TrussHarvester(Harvester):
                 float(np.linalg.norm(self.kin.tcp(arm, _half(points[near], arm))[:3, 3] - start)) < NEAR_PLANT_M:
             near += 1
         fast = points[max(near - 1, 0):]
-        speed = min(self.cfg.return_speed, DEFAULT_MODEL.arm.max_joint_speed)
+        speed = min(self.cfg.return_speed if speed is None else speed, DEFAULT_MODEL.arm.max_joint_speed)
         n_fast = len(thinned(fast, speed, 1.0 / self.cfg.rate_hz))
         sm = self._follow(points[:near], state_name, watch=watch and (lambda q, left: watch(q, left + n_fast)),
                           gentle=gentle, smoother=smoother, settle=False)
@@ -467,5 +468,5 @@ class TrussHarvester(Harvester):
                      self.builder.task.dq_max * self.cfg.approach.policy_steps)
         self.state = "HOME"
         self.on_status("HOME")
-        self._walk_back(back, "HOME", branch_arm)
+        self._walk_back(back, "HOME", branch_arm, speed=self.cfg.home_speed)  # nothing in hand
         res.home_s = round(time.monotonic() - t0, 4)

@@ -26,7 +26,8 @@ FAULTS = {"NONE": 0, "STALL": 1, "OVERCURRENT": 2, "OVERTEMP": 3, "CMD_TIMEOUT":
 
 
 class GripperNode:
-    """One gripper ("branch" or "tomato")."""
+    """One end effector, named for the arm it is on ("left" or "right"); either may take the fruit
+    (DETACH) or the branch."""
 
     def __init__(self, bus: can.BusABC, node: str, status_period: float = 0.02, heartbeat_period: float = 0.1,
                  detach_time: float = 0.5) -> None:
@@ -116,7 +117,7 @@ class GripperNode:
                 self.state, self.goal, self.force = "OPENING", "OPEN", 0.0
                 self.open_to = min(width, OPEN_WIDTH) if width > 0 else OPEN_WIDTH
             elif cmd == "DETACH":
-                if self.node == "tomato" and self.state == "HOLDING":
+                if self.state == "HOLDING":
                     self.state, self.twist = "DETACHING", twist
                     self._detach_until = time.monotonic() + self.detach_time
             elif cmd == "STOP":

@@ -70,9 +70,12 @@ class BenchOptions:
                         choices=("top-down", "nearest"))
     track: bool = option(False, "hil: the service re-perceives the targets during the approach (config "
                          "tracking.enabled)")
-    return_speed_deg_s: float | None = option(None, "truss: joint speed of the ways back to the bin and home "
+    return_speed_deg_s: float | None = option(None, "truss: joint speed of the ways back to the bin "
                                               "(config harvest.return_speed_deg_s; default the config's)",
                                               min=10.0, max=180.0)
+    home_speed_deg_s: float | None = option(None, "truss: joint speed of the branch arm's way home at the end "
+                                            "(config harvest.home_speed_deg_s; default the config's)",
+                                            min=10.0, max=180.0)
     policy_steps_per_cycle: int | None = option(None, "truss: the most policy steps a control cycle of the approach "
                                                 "(config harvest.policy_steps_per_cycle; default the config's)",
                                                 min=1, max=6)
@@ -163,7 +166,8 @@ def _bench_hil(o: BenchOptions) -> int:
         if tier not in TIERS:
             raise CliError(f"--tier: unknown tier {tier!r}: choose from {', '.join(TIERS)}")
         res = bench_truss(seeds(o.seeds or "1000000:20"), out, policy, seg, tier=tier, order=o.order,
-                          stabilize=o.stabilize, return_speed_deg_s=o.return_speed_deg_s, look_ahead=o.look_ahead,
+                          stabilize=o.stabilize, return_speed_deg_s=o.return_speed_deg_s,
+                          home_speed_deg_s=o.home_speed_deg_s, look_ahead=o.look_ahead,
                           route=o.route, policy_steps_per_cycle=o.policy_steps_per_cycle, preshape=o.preshape)
         write_json(res, o.json or str(out / "truss.json"))
         return 0

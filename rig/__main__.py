@@ -58,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
                         "e.g. nothing found to pick) is over; 0: only --scene-timeout ends it")
     p.add_argument("--advance-on-home", action="store_true",
                    help="next scene whenever the arms come back home after leaving it (picked or not)")
+    p.add_argument("--time-from-look", action="store_true",
+                   help="a scene's time runs from the first camera frame asked for in it, not from when its plant "
+                        "was put there (the scene line's before_look_s says how long that was)")
     p.add_argument("--home-dwell", type=float, default=0.0,
                    help="a scene ends only once the arms have stayed home this long (s; a controller that tries "
                         "a fruit again from home sets out within it); its time ends when they came home")
@@ -93,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     if not args.empty:
         rig.load(scenes[0])
     clock = SceneClock(time.monotonic(), scene_timeout=args.scene_timeout, idle_timeout=args.idle_timeout,
-                       advance_on_home=args.advance_on_home, home_dwell=args.home_dwell)
+                       advance_on_home=args.advance_on_home, home_dwell=args.home_dwell,
+                       from_first_look=args.time_from_look)
+    rig.camera.on_request = clock.looked
     print(json.dumps({"ready": True, "left": [rig.emu.left.command_port, rig.emu.left.state_port],
                       "right": [rig.emu.right.command_port, rig.emu.right.state_port],
                       "camera": rig.camera.port, "can": [args.can_interface, args.can_channel],
@@ -111,7 +116,9 @@ def main(argv: list[str] | None = None) -> int:
                 # one line per finished scene: what really happened (the bench scores from this)
                 line = {"scene": scenes[k % count].seed, "picked": bool(rig.picked),
                         "timed_out": timed_out, "s": round(clock.elapsed(now, done), 2),
-                        "started": round(time.time() - (now - clock.since), 3)}  # unix s
+                        "started": round(time.time() - (now - clock.start), 3),  # unix s
+                        # s from the plant put there to the first look (the controller's pause)
+                        "before_look_s": round(clock.start - clock.since, 2)}
                 if args.truss:
                     line["truss"] = rig.truss_tally()
                     line["closes"] = rig.truss_events.get("closes", [])  # each close of the jaws, what it met

@@ -57,11 +57,13 @@ BETWEEN_TRUSSES_S = HOME_DWELL_S + 1.0
 
 def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path | None, tier: str = "greenhouse",
                 order: str = "top-down", stabilize: bool = True, scene_timeout: float = 100.0,
-                progress: bool = True, return_speed_deg_s: float | None = None, look_ahead: bool = True,
+                progress: bool = True, return_speed_deg_s: float | None = None,
+                home_speed_deg_s: float | None = None, look_ahead: bool = True,
                 route: bool = True, policy_steps_per_cycle: int | None = None, preshape: bool = True) -> dict:
     """Harvest the truss of each seed of `tier` through the HIL stack; returns the report.
-    `return_speed_deg_s`, `look_ahead`, `route`, `policy_steps_per_cycle`, `preshape`: the service's
-    `harvest.return_speed_deg_s` (None: the schema's), `harvest.look_ahead`, `harvest.route`,
+    `return_speed_deg_s`, `home_speed_deg_s`, `look_ahead`, `route`, `policy_steps_per_cycle`,
+    `preshape`: the service's `harvest.return_speed_deg_s` and `harvest.home_speed_deg_s` (None:
+    the schema's), `harvest.look_ahead`, `harvest.route`,
     `harvest.policy_steps_per_cycle` (None: the schema's) and `harvest.preshape_jaws`."""
 
     from controller.records import RecordStore, truss_summary
@@ -70,10 +72,11 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
     sr = ServiceRig(out_dir, (seeds[0], len(seeds)), policy, segmenter, scene_timeout=scene_timeout,
                     stabilize=stabilize, max_identical_failures=0, idle_s=BETWEEN_TRUSSES_S,
                     rig_args=("--tier", tier, "--truss", "--idle-timeout", "25", "--home-dwell",
-                              str(HOME_DWELL_S)),
+                              str(HOME_DWELL_S), "--time-from-look"),
                     harvest={"mode": "truss", "truss_order": order, "look_ahead": look_ahead, "route": route,
                              "preshape_jaws": preshape,
                              **({} if return_speed_deg_s is None else {"return_speed_deg_s": return_speed_deg_s}),
+                             **({} if home_speed_deg_s is None else {"home_speed_deg_s": home_speed_deg_s}),
                              **({} if policy_steps_per_cycle is None else
                                 {"policy_steps_per_cycle": policy_steps_per_cycle})})
     scenes = run_scenes(sr, len(seeds), "trusses", progress)
@@ -93,6 +96,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
     report = {
         "seeds": f"{seeds[0]}:{len(seeds)}", "tier": tier, "order": order, "stabilize": stabilize,
         "return_speed_deg_s": return_speed_deg_s or defaults()["harvest"]["return_speed_deg_s"],
+        "home_speed_deg_s": home_speed_deg_s or defaults()["harvest"]["home_speed_deg_s"],
         "look_ahead": look_ahead,
         "route": route,
         "preshape_jaws": preshape,

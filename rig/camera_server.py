@@ -14,6 +14,7 @@ import json
 import multiprocessing
 import socket
 import threading
+import time
 from typing import Callable
 
 import numpy as np
@@ -136,6 +137,8 @@ class CameraServer:
         self._stop = threading.Event()
         self.frames = 0
         self.fail_next = 0  # fault injection: drop this many requests
+        #: called as f(t) with the monotonic time (s) of each frame asked for, before it renders
+        self.on_request: Callable[[float], None] | None = None
         #: called as f(world, q12) after the arms are posed and before each render (e.g. a
         #: calibration board carried by a tool, rig/board.py)
         self.decorations: list[Callable[[HarvestWorld, np.ndarray], None]] = []
@@ -166,6 +169,8 @@ class CameraServer:
                     break
                 if line.strip() != b"FRAME":
                     continue
+                if self.on_request is not None:
+                    self.on_request(time.monotonic())
                 if self.fail_next > 0:
                     self.fail_next -= 1
                     break

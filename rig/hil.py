@@ -42,6 +42,7 @@ from sim.truss import PULL_M, TWIST_RAD, TrussPhysics
 from sim.world import HarvestWorld
 
 _CLOSED_ON_SOMETHING = ("HOLDING", "DETACHING", "DETACHED")  # gripper states with the jaws on an object
+ARMS = ("left", "right")  # each carries an end effector, its CAN node named for it
 
 #: The simulated rig shares this machine's two cores (and, in-process, the GIL) with the emulators
 #: and the renderer: it allows 6 cycles of state age, 10 missed cycles in a row (0.33 s), 0.25 rad of tracking
@@ -73,8 +74,8 @@ class SimulatedRig:
         self.bus_config = bus or BusConfig(channel=f"harvest-{uuid.uuid4().hex[:8]}")
         self.channel = self.bus_config.channel
         self._buses = [open_bus(self.bus_config) for _ in range(2)]
-        self.grippers = {"branch": GripperNode(self._buses[0], "branch").start(),
-                         "tomato": GripperNode(self._buses[1], "tomato").start()}
+        # the same end effector on each arm, a node each; the controller says which takes the fruit
+        self.grippers = {arm: GripperNode(bus, arm).start() for arm, bus in zip(ARMS, self._buses)}
         self.scene: Scene | None = None
         self._world_scene: Scene | None = None  # what the world and the camera show of it
         self.camera = CameraServer(self._camera_state, port=camera_port, render_process=render_process).start()
@@ -166,20 +167,19 @@ class SimulatedRig:
                     if self.physics is not None:
                         self._truss_tick(scene, q, min(elapsed, 0.02))  # behind: slow down, no catching up
                 continue
-            tcp = {arm: self.kin.tcp(arm, q[6 * k: 6 * k + 6])[:3, 3] for k, arm in enumerate(("left", "right"))}
-            t_near = np.linalg.norm(tcp[scene.tomato_arm] - scene.tomato_center) <= DEFAULT_TASK.success_radius
-            b_near = np.linalg.norm(tcp[scene.branch_arm] - scene.branch_point) <= DEFAULT_TASK.success_radius
-            tg, bg = self.grippers["tomato"], self.grippers["branch"]
-            if tg.state not in ("DETACHING", "DETACHED") and not self.picked:
+            tcp = {arm: self.kin.tcp(arm, q[6 * k: 6 * k + 6])[:3, 3] for k, arm in enumerate(ARMS)}
+            for arm, node in self.grippers.items():  # either end effector may take either target
+                t_near = np.linalg.norm(tcp[arm] - scene.tomato_center) <= DEFAULT_TASK.success_radius
+                b_near = np.linalg.norm(tcp[arm] - scene.branch_point) <= DEFAULT_TASK.success_radius
+                if node.state in ("OPEN", "OPENING", "CLOSING"):
+                    node.object_width = (2 * scene.tomato_radius if t_near and not self.picked
+                                         else 2 * scene.branch_radius if b_near else None)
+                if node.state == "DETACHED" and t_near and not self.picked and self._opened_on_scene:
+                    with self.emu.shared.lock:
+                        self.world.remove_part("tomato")  # the fruit now travels in the gripper
+                    self.picked = True
+            if not self.picked and all(n.state not in ("DETACHING", "DETACHED") for n in self.grippers.values()):
                 self._opened_on_scene = True  # not (or no longer) carrying the previous plant's fruit
-            if tg.state in ("OPEN", "OPENING", "CLOSING") and not self.picked:
-                tg.object_width = 2 * scene.tomato_radius if t_near else None
-            if bg.state in ("OPEN", "OPENING", "CLOSING"):
-                bg.object_width = 2 * scene.branch_radius if b_near else None
-            if tg.state == "DETACHED" and not self.picked and self._opened_on_scene:
-                with self.emu.shared.lock:
-                    self.world.remove_part("tomato")  # the fruit now travels in the gripper
-                self.picked = True
 
     def _truss_tick(self, scene: Scene, q: np.ndarray, dt: float) -> None:
         """One monitor tick of a truss scene: jaws from the TCPs and the firmware's widths, what
@@ -189,24 +189,22 @@ class SimulatedRig:
         pick when the target's pedicel broke with it in the hand."""
         ph, ev = self.physics, self.truss_events
         t_cpu = time.thread_time()
-        tcp = {}
-        for g, arm in (("tomato", scene.tomato_arm), ("branch", scene.branch_arm)):
-            k = 0 if arm == "left" else 1
-            tcp[g] = self.kin.tcp(arm, q[6 * k: 6 * k + 6])
-        tg = self.grippers["tomato"]
-        if tg.state == "DETACHING":
-            ev["twist"] = min(TWIST_RAD, ev.get("twist", 0.0) + TWIST_RAD * dt / tg.detach_time)
-        elif tg.state in ("OPEN", "OPENING"):
-            ev["twist"] = 0.0
+        tcp = {arm: self.kin.tcp(arm, q[6 * k: 6 * k + 6]) for k, arm in enumerate(ARMS)}
+        twists = ev.setdefault("twist", {})
+        for arm, node in self.grippers.items():  # a DETACH turns the wrist, held until the jaws open
+            if node.state == "DETACHING":
+                twists[arm] = min(TWIST_RAD, twists.get(arm, 0.0) + TWIST_RAD * dt / node.detach_time)
+            elif node.state in ("OPEN", "OPENING"):
+                twists[arm] = 0.0
         target = ph.truss.target
-        for g in ("tomato", "branch"):
-            node = self.grippers[g]
-            prev = ev.get(f"{g}_state")
-            ev[f"{g}_state"] = node.state
+        closed_on = ev.setdefault("closed_on", {})
+        for arm, node in self.grippers.items():
+            prev = ev.get(f"{arm}_state")
+            ev[f"{arm}_state"] = node.state
             if node.state in ("OPEN", "OPENING", "CLOSING"):
-                if node.state != "CLOSING" and ph.holding(g):
-                    ph.release(g)
-                got = ph.between_jaws(g)
+                if node.state != "CLOSING" and ph.holding(arm):
+                    ph.release(arm)
+                got = ph.between_jaws(arm)
                 node.object_width = got[1] if got else None
             if node.state == prev:
                 continue
@@ -214,43 +212,41 @@ class SimulatedRig:
                 # HOLDING, or already DETACHING: the controller may command DETACH within a tick
                 # of HOLDING, and the jaws hold what they closed on all the same
                 moved = ph.fruit_displacement(target)
-                kind = ph.grasp(g, force=node.force)
-                ev[f"{g}_closed_on"] = kind
-                if g == "tomato":
+                kind = ph.grasp(arm, force=node.force)
+                closed_on[arm] = kind
+                if kind != "peduncle":  # the jaws that went for a fruit
                     ev["moved_before_close_m"] = round(moved, 4)
-                self._log_close(g, kind, tcp[g][:3, 3], node)
+                self._log_close(arm, kind, tcp[arm][:3, 3], node)
             elif node.state == "CLOSED_EMPTY":
-                ev[f"{g}_closed_on"] = None
-                if g == "tomato":
-                    ev["moved_before_close_m"] = round(ph.fruit_displacement(target), 4)
-                self._log_close(g, None, tcp[g][:3, 3], node)
-        widths = {g: self.grippers[g].width for g in ("tomato", "branch")}
-        tw = ev.get("twist", 0.0)
+                closed_on[arm] = None
+                ev["moved_before_close_m"] = round(ph.fruit_displacement(target), 4)
+                self._log_close(arm, None, tcp[arm][:3, 3], node)
+        widths = {arm: node.width for arm, node in self.grippers.items()}
         # the wrist turns the way the DETACH said (the firmware's `twist`), and draws back meanwhile
-        ph.step(tcp, widths, max(dt, ph.dt), twist={"tomato": tg.twist * tw}, pull={"tomato": PULL_M * tw / TWIST_RAD})
-        if ph.slipped["tomato"]:
-            ev["slipped"] = True
-        for g in ("tomato", "branch"):  # a grasp the physics let go of: the jaws close on empty
-            node, kind = self.grippers[g], str(ev.get(f"{g}_closed_on"))
+        ph.step(tcp, widths, max(dt, ph.dt), twist={a: self.grippers[a].twist * tw for a, tw in twists.items()},
+                pull={a: PULL_M * tw / TWIST_RAD for a, tw in twists.items()})
+        lost = ev.setdefault("lost", {})
+        for arm, node in self.grippers.items():  # a grasp the physics let go of: the jaws close on empty
+            ev["slipped"] = ev.get("slipped", False) or ph.slipped[arm]
+            kind = str(closed_on.get(arm))
             held = kind == "peduncle" or kind.startswith("fruit:")
-            if node.state in _CLOSED_ON_SOMETHING and held and ph.holding(g) is None \
-                    and ph.between_jaws(g) is None:
+            if node.state in _CLOSED_ON_SOMETHING and held and ph.holding(arm) is None \
+                    and ph.between_jaws(arm) is None:
                 node.lose_object()
-                ev[f"{g}_lost"] = kind
+                lost[arm] = kind
+        in_hand = {ph.holding(arm) for arm in ARMS} - {None}
         if target in ph.detached and not ev.get("detached_at"):
-            ev["detached_at"] = tg.state
-        held = ph.holding("tomato")
+            ev["detached_at"] = {arm: node.state for arm, node in self.grippers.items()}
         logged = ev.setdefault("detached", [])
         for k in sorted(ph.detached - {d["fruit"] for d in logged}):
             # each pedicel that broke: what each gripper was doing, how far its jaws were from it
             pos = ph.fruit_pose(k)[0]
             why = next((b for b in ph.breaks if b["fruit"] == k), {"fruit": k})  # pull, bend, pads_on_it
-            logged.append({**why, "in_hand": held == f"fruit:{k}",
-                           **{f"{g}_state": self.grippers[g].state for g in ("tomato", "branch")},
-                           **{f"{g}_m": round(float(np.linalg.norm(tcp[g][:3, 3] - pos)), 4)
-                              for g in ("tomato", "branch")}})
+            logged.append({**why, "in_hand": f"fruit:{k}" in in_hand,
+                           **{f"{arm}_state": node.state for arm, node in self.grippers.items()},
+                           **{f"{arm}_m": round(float(np.linalg.norm(tcp[arm][:3, 3] - pos)), 4) for arm in ARMS}})
         for k in ph.detached:
-            if held == f"fruit:{k}" and k not in self.picked_fruits:
+            if f"fruit:{k}" in in_hand and k not in self.picked_fruits:
                 self.picked_fruits.append(k)  # its pedicel broke with it in the hand
                 with self.emu.shared.lock:  # the fruit now travels in the gripper
                     self.world.remove_part("tomato" if k == target else f"truss.fruit{k}")
@@ -261,14 +257,14 @@ class SimulatedRig:
         self.truss_cpu_s += time.thread_time() - t_cpu  # the physics' share of this thread's CPU time
 
     def _log_close(self, gripper: str, kind: str | None, centre: np.ndarray, node: GripperNode) -> None:
-        """One line of the scene's `truss_events["closes"]`: what `gripper`'s jaws closed on, the
-        width they closed from (m), and the nearest fruit still on the truss, how far (m) its
-        centre lay from the jaws' centre `centre` (tomato gripper; for a close on nothing this
-        tells a miss from a fruit pushed out)."""
+        """One line of the scene's `truss_events["closes"]`: what `gripper`'s jaws (the arm's)
+        closed on, the width they closed from (m), and, unless they hold the peduncle, the nearest
+        fruit still on the truss, how far (m) its centre lay from the jaws' centre `centre` (for a
+        close on nothing this tells a miss from a fruit pushed out)."""
         ph = self.physics
         line: dict = {"gripper": gripper, "on": kind,
                       "from_m": round(node.closed_from[-1], 4) if node.closed_from else None}
-        if gripper == "tomato":
+        if kind != "peduncle":
             left = [i for i in range(len(ph.truss.fruits)) if i not in ph.detached]
             if left:
                 d = {i: float(np.linalg.norm(ph.fruit_pose(i)[0] - centre)) for i in left}
@@ -295,12 +291,15 @@ class SimulatedRig:
         if self.physics is None or self.picked:
             return None
         ev = self.truss_events
-        closed = ev.get("tomato_closed_on", "never")
+        closes = ev.get("closed_on", {})
+        # the jaws that went for the fruit: those that closed on anything but the peduncle
+        arm = next((a for a, k in closes.items() if k != "peduncle"), None)
+        closed = closes[arm] if arm is not None else "never"
         if closed == "leaf":
             return "pinched leaf"
         if ev.get("moved_before_close_m", 0.0) > 0.02:
             return "pushed away"
-        if ev.get("slipped") or ev.get("tomato_lost"):
+        if ev.get("slipped") or (arm is not None and arm in ev.get("lost", {})):
             return "slipped"
         if closed is None or (closed != "never" and not str(closed).startswith("fruit:")):
             return "missed"

@@ -28,6 +28,10 @@ class SceneClock:
     home_dwell: float = 0.0
     left_home: bool = False
     home_at: float | None = None  # s, when the arms last came home after leaving it
+    #: the scene's time runs from the first camera frame asked for in it (`looked`), not from when
+    #: the plant was put there: a pause the controller takes before it starts is not the plant's
+    from_first_look: bool = False
+    first_look: float | None = None  # s, the first frame asked for since the scene began
 
     def update(self, deviation: float, picked: bool, now: float) -> tuple[bool, bool]:
         """(done, timed_out) after a reading whose largest joint deviation from home is
@@ -45,11 +49,23 @@ class SceneClock:
                                                     and waited > self.idle_timeout)
         return done, timed_out and not done
 
+    def looked(self, at: float) -> None:
+        """A camera frame was asked for at `at` (s); the first since the scene began is kept."""
+        if self.first_look is None and at >= self.since:
+            self.first_look = at
+
+    @property
+    def start(self) -> float:
+        """When the scene's time starts (s): its first look with `from_first_look` (once there is
+        one), else when it began."""
+        return self.first_look if self.from_first_look and self.first_look is not None else self.since
+
     def elapsed(self, now: float, done: bool) -> float:
-        """The scene's time (s): until the arms came home when it is done, else until `now`."""
+        """The scene's time (s): from `start` until the arms came home when it is done, else
+        until `now`."""
         end = self.home_at if done and self.home_at is not None else now
-        return end - self.since
+        return end - self.start
 
     def next(self, now: float) -> None:
         """The next scene begins at `now`."""
-        self.since, self.left_home, self.home_at = now, False, None
+        self.since, self.left_home, self.home_at, self.first_look = now, False, None, None

@@ -100,7 +100,7 @@ def physics_only(seeds: list[int], source: str = "greenhouse") -> dict:
             tcp = {g: kin.tcp(a, q[6 * idx[a]: 6 * idx[a] + 6]) for g, a in (("tomato", s.tomato_arm),
                                                                               ("branch", s.branch_arm))}
             t0 = time.process_time()
-            with TrussPhysics(s) as ph:
+            with TrussPhysics(s, grippers=("tomato", "branch")) as ph:
                 w = {"tomato": 0.12, "branch": 0.12}
                 ph.step(tcp, w, 0.2)
                 got = {g: ph.between_jaws(g) for g in ("tomato", "branch")}

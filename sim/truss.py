@@ -17,16 +17,17 @@ world), the scene's `Truss`:
   stalk's bending, `CALYX_STIFFNESS`, or what holds the fruit's pose); the pedicel breaks at
   the knuckle (the fruit becomes a free body) when the knuckle's load change reaches
   ΔF/`Truss.detach_force` + ΔM/`Truss.detach_torque` ≥ 1 (ΔF low-passed over 10 ms);
-* each gripper's jaws as two kinematic finger pads (`JAW_PAD_HALF`, m) on the TCP frame's x axis,
+* each gripper's jaws (the same end effector on each arm) as two kinematic finger pads
+  (`JAW_PAD_HALF`, m) on the TCP frame's x axis,
   their inner faces ±width/2 from the approach axis (tool z), set every step from the arm's TCP
   pose and the firmware's jaw width; a `twist` (rad) swings them about the approach axis through
   the held fruit's knuckle (a bending pick), a `pull` (m) draws them back along it.
 
 What lies between the jaws is found by ray tests between the pads (`between_jaws`), never from a
 distance to a target; jaws close on a fruit where both pads touch it. `grasp()` fixes the held
-object to a pad; the tomato grasp holds by friction only (it carries at most `FRICTION` × grip
+object to a pad; a fruit's grasp holds by friction only (it carries at most `FRICTION` × grip
 force on both pads: a larger pull draws the fruit out, and `SLIP_M` of sliding lets it go), the
-branch grasp up to `BRANCH_HOLD_N`. Leaves and other plant parts are static and only seen by the jaws' rays (the
+peduncle's up to `BRANCH_HOLD_N`. Leaves and other plant parts are static and only seen by the jaws' rays (the
 truss passes through them).
 
 Explicit springs on light links need a small step: links are given at least the rotational
@@ -62,7 +63,7 @@ SLIP_LOAD = 0.9  # of the friction force: the load at which the fruit slides in 
 TWIST_RAD = 1.4  # rad: the tomato gripper's wrist twist about the approach axis while DETACHING
 PULL_M = 0.03  # m: and its pull back along the approach axis meanwhile
 WAKE_DISTANCE = 0.2  # m: a TCP closer than this to the truss keeps the physics stepping
-GRIPPERS = ("branch", "tomato")
+GRIPPERS = ("left", "right")  # the grippers' jaws, by default named for the arms that carry them
 _RAY, _TRUSS, _PADS, _STATIC = 1, 2, 4, 8  # collision groups (bullet's rays are in group 1)
 STATIC_REACH = 0.30  # m around the two grasp points: the parts the jaws' rays may meet
 _TRUSS_KINDS = {"fruit", "pedicel", "calyx", "peduncle"}
@@ -130,9 +131,11 @@ class _Grasp:
 class TrussPhysics:
     """The truss of `scene` with both grippers' jaws; `step()` advances it (see the module doc)."""
 
-    def __init__(self, scene: Scene, rate_hz: float = 240.0, sleep: bool = True) -> None:
+    def __init__(self, scene: Scene, rate_hz: float = 240.0, sleep: bool = True,
+                 grippers: tuple[str, ...] = GRIPPERS) -> None:
         """`sleep`: skip steps while no jaw is near and the truss is at rest (False: always step,
-        e.g. to push it with external forces)."""
+        e.g. to push it with external forces); `grippers`: the names of the jaws (the same end
+        effector each: what a grasp holds and how follows from what lies between the jaws)."""
         if scene.truss is None:
             raise ValueError("scene has no truss")
         self.scene, self.truss = scene, scene.truss
@@ -147,7 +150,7 @@ class TrussPhysics:
         self._build_static(scene)
         self.pads: dict[str, tuple[int, int]] = {}
         box = p.createCollisionShape(p.GEOM_BOX, halfExtents=JAW_PAD_HALF, physicsClientId=c)
-        for g in GRIPPERS:
+        for g in grippers:
             pair = tuple(p.createMultiBody(0, box, -1, (0.0, 0.0, -10.0 - k), physicsClientId=c) for k in range(2))
             for b in pair:
                 p.setCollisionFilterGroupMask(b, -1, _PADS, _TRUSS, physicsClientId=c)
@@ -161,10 +164,10 @@ class TrussPhysics:
         #: which grippers' pads touched the fruit or its stalk then
         self.breaks: list[dict] = []
         self.free_fruit: dict[int, int] = {}  # fruit index → its free body once off the plant
-        self.slipped: dict[str, bool] = {g: False for g in GRIPPERS}
+        self.slipped: dict[str, bool] = {g: False for g in grippers}
         self.steps = 0
         self._force_lp = np.zeros(len(self.truss.fruits))  # N, the knuckles' load change, low-passed
-        self._slip_lp = 0.0  # N·m: the tomato grasp's torque, low-passed
+        self._slip_lp: dict[str, float] = {}  # N·m: each fruit grasp's torque, low-passed
         # the knuckles' reaction forces in the sampled pose (world frame, N): one step at rest
         self._f0 = np.zeros((len(self.truss.fruits), 3))
         self._springs()
@@ -436,7 +439,7 @@ class TrussPhysics:
     def grasp(self, gripper: str, force: float = 20.0) -> str | None:
         """Fix what lies between the jaws to a pad (a constraint); returns its kind, or None when
         nothing or something the hand cannot hold (a leaf, a stem) is there. `force`: the grip
-        force per pad (N); the tomato grasp holds up to FRICTION·2·force (N) and that times the
+        force per pad (N); a fruit's grasp holds up to FRICTION·2·force (N) and that times the
         object's half width (N·m) in torque."""
         self.release(gripper)
         self.slipped[gripper] = False
@@ -451,7 +454,7 @@ class TrussPhysics:
             i = int(kind.split(":")[1])
             body, link = (self.free_fruit[i], -1) if i in self.free_fruit else (self.body, self.fruit_link[i])
             mu_n = FRICTION * 2.0 * force
-            cap_f, cap_t = (mu_n, mu_n * width / 2) if gripper == "tomato" else (BRANCH_HOLD_N, BRANCH_HOLD_N * 0.05)
+            cap_f, cap_t = mu_n, mu_n * width / 2
         else:
             return kind  # pinched, not held
         self._attach(gripper, kind, body, link, cap_f, cap_t)
@@ -490,15 +493,15 @@ class TrussPhysics:
         rel_pos, rel_orn = self._in_pad_frame(pad, body, link)
         cid = p.createConstraint(pad, -1, body, link, p.JOINT_FIXED, (0, 0, 0), rel_pos, (0, 0, 0),
                                  parentFrameOrientation=rel_orn, childFrameOrientation=(0, 0, 0, 1), physicsClientId=c)
-        # the tomato grasp is friction: it carries at most what friction holds, and beyond that the
-        # fruit slides in the jaws (`_check_slip`); the branch grasp is a clamp
-        friction = gripper == "tomato"
+        # a fruit's grasp is friction: it carries at most what friction holds, and beyond that the
+        # fruit slides in the jaws (`_check_slip`); the peduncle's is a clamp
+        friction = kind.startswith("fruit:")
         p.changeConstraint(cid, maxForce=cap_f if friction else max(cap_f, cap_t) * 3.0, physicsClientId=c)
         for pb in self.pads[gripper]:
             p.setCollisionFilterPair(pb, body, -1, link, 0, physicsClientId=c)
         self.grasps[gripper] = _Grasp(kind, body, link, cid, pad, cap_f, cap_t, np.asarray(rel_pos))
-        if gripper == "tomato":
-            self._slip_lp = 0.0
+        if friction:
+            self._slip_lp[gripper] = 0.0
 
     def release(self, gripper: str) -> None:
         """Open: the held object is let go."""
@@ -648,21 +651,23 @@ class TrussPhysics:
                 self._attach(g, gr.kind, body, -1, gr.force_cap, gr.torque_cap)
 
     def _check_slip(self) -> None:
-        """The tomato grasp gives (the fruit is let go) when the fruit has slid `SLIP_M` in the
+        """A fruit's grasp gives (the fruit is let go) when the fruit has slid `SLIP_M` in the
         jaws while the grasp carries what friction holds (it carries at most the friction force,
         so a larger pull draws the fruit out; below it the constraint's own give, which lets a
         free fruit trail the swinging pads, is not sliding), or when its torque, low-passed over
         10 ms like the knuckles', exceeds what friction holds."""
-        gr = self.grasps.get("tomato")
-        if gr is None:
-            return
-        st = p.getConstraintState(gr.cid, physicsClientId=self.cid)
-        self._slip_lp += self.dt / (self.dt + 0.01) * (float(np.linalg.norm(st[3:6])) - self._slip_lp)
-        rel = np.asarray(self._in_pad_frame(gr.pad, gr.body, gr.link)[0])
-        at_friction = float(np.linalg.norm(st[:3])) >= SLIP_LOAD * gr.force_cap
-        if (at_friction and float(np.linalg.norm(rel - gr.rel_pos)) > SLIP_M) or self._slip_lp > gr.torque_cap:
-            self.release("tomato")
-            self.slipped["tomato"] = True
+        for g, gr in list(self.grasps.items()):
+            if not gr.kind.startswith("fruit:"):
+                continue
+            st = p.getConstraintState(gr.cid, physicsClientId=self.cid)
+            lp = self._slip_lp.get(g, 0.0)
+            lp += self.dt / (self.dt + 0.01) * (float(np.linalg.norm(st[3:6])) - lp)
+            self._slip_lp[g] = lp
+            rel = np.asarray(self._in_pad_frame(gr.pad, gr.body, gr.link)[0])
+            at_friction = float(np.linalg.norm(st[:3])) >= SLIP_LOAD * gr.force_cap
+            if (at_friction and float(np.linalg.norm(rel - gr.rel_pos)) > SLIP_M) or lp > gr.torque_cap:
+                self.release(g)
+                self.slipped[g] = True
 
     # ------------------------------------------------------------------ state
     def fruit_pose(self, i: int) -> tuple[np.ndarray, np.ndarray]:

@@ -99,6 +99,9 @@ class FakeGrippers:
         self.twists: list[int] = []  # each DETACH's way
         self.states = {"tomato": "OPEN", "branch": "OPEN"}
 
+    def bind(self, tomato_arm: str) -> None:
+        self.calls.append(("bind", tomato_arm))
+
     def close_on_object(self, node: str, timeout: float = 2.0, **_) -> None:
         self.calls.append(("close", node))
         self.states[node] = "HOLDING"
@@ -312,9 +315,10 @@ def test_a_harvest_runs_every_state_and_returns_home():
     assert att.outcome == "success", (att.failure_state, att.failure_cause)
     assert list(att.timings) == ["PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE", "PICK", "RETREAT", "RELEASE", "HOME"]
     assert att.tomato_arm == "left"
-    # the approach pre-shapes the tomato jaws round the fruit; the branch jaws stay wide open
-    assert grippers.calls == [("preshape", "tomato"), ("close", "branch"), ("close", "tomato"), ("detach", "tomato"),
-                              ("open", "branch"), ("open", "tomato")]
+    # the assigned arm's end effector takes the fruit; the approach pre-shapes its jaws round it,
+    # the branch jaws stay wide open
+    assert grippers.calls == [("bind", "left"), ("preshape", "tomato"), ("close", "branch"), ("close", "tomato"),
+                              ("detach", "tomato"), ("open", "branch"), ("open", "tomato")]
     assert grippers.twists == [1] and att.phases["twist"] == 1  # no other fruit seen: the positive way
     assert np.abs(arms.joints() - HOME).max() < math.radians(0.5)
     assert h.state == "IDLE"

@@ -17,8 +17,9 @@ from firmware_stubs.gripper import SPEED, GripperNode
 def rig():
     channel = f"test-{uuid.uuid4().hex[:8]}"
     fw_bus = open_bus(BusConfig(channel=channel))
-    nodes = {n: GripperNode(fw_bus if n == "branch" else open_bus(BusConfig(channel=channel)), n).start()
-             for n in ("branch", "tomato")}
+    # one end effector on each arm; until told otherwise the client gives the right one the fruit
+    nodes = {role: GripperNode(fw_bus if arm == "left" else open_bus(BusConfig(channel=channel)), arm).start()
+             for role, arm in (("branch", "left"), ("tomato", "right"))}
     client = EndEffectorClient(BusConfig(channel=channel))
     client.channel = channel
     client.wait_alive(1.0)
@@ -32,13 +33,14 @@ def rig():
 
 def test_dbc_round_trip_and_strict_ranges():
     c = Codec()
-    msg = c.encode("tomato", "CMD", Command="CLOSE", ForcePct=40, Seq=3, Width=0, Twist=0)
-    assert msg.arbitration_id == 0x102
-    assert c.decode(msg) == ("tomato", "CMD", {"Command": "CLOSE", "Twist": 0, "ForcePct": 40, "Seq": 3, "Width": 0})
+    msg = c.encode("right", "CMD", Command="CLOSE", ForcePct=40, Seq=3, Width=0, Twist=0)
+    assert msg.arbitration_id == 0x102 and c.encode("left", "CMD", Command="OPEN", ForcePct=40, Seq=3, Width=0,
+                                                    Twist=0).arbitration_id == 0x101
+    assert c.decode(msg) == ("right", "CMD", {"Command": "CLOSE", "Twist": 0, "ForcePct": 40, "Seq": 3, "Width": 0})
     with pytest.raises(Exception):
-        c.encode("tomato", "CMD", Command="CLOSE", ForcePct=140, Seq=3, Width=0, Twist=0)
+        c.encode("right", "CMD", Command="CLOSE", ForcePct=140, Seq=3, Width=0, Twist=0)
     with pytest.raises(Exception):  # every signal of the frame is given
-        c.encode("tomato", "CMD", Command="CLOSE", ForcePct=40, Seq=3, Width=0)
+        c.encode("right", "CMD", Command="CLOSE", ForcePct=40, Seq=3, Width=0)
     with pytest.raises(ValueError):
         c.decode(can.Message(arbitration_id=0x182, data=b"\x01", is_extended_id=False))
     assert c.decode(can.Message(arbitration_id=0x555, data=b"", is_extended_id=False)) is None
@@ -58,6 +60,26 @@ def test_close_detach_release(rig):
         client.detach(twist=0)
     assert client.open("tomato").state == "OPEN"
     assert client.open("branch").width == pytest.approx(0.12, abs=1e-3)
+
+
+def test_the_roles_go_to_the_end_effectors_of_the_arms_the_attempt_assigned(rig):
+    """Both arms carry the same end effector: bound the other way round, the left arm's takes
+    the fruit (CLOSE, DETACH) and the right arm's the branch; a node may also be named."""
+    client, nodes = rig
+    left, right = nodes["branch"], nodes["tomato"]  # as the fixture's default binding has them
+    client.bind("left")
+    assert client.node("tomato") == "left" and client.node("branch") == "right" and client.node("right") == "right"
+    left.object_width, right.object_width = 0.07, 0.012
+    client.close_on_object("tomato")
+    assert left.state == "HOLDING" and right.state == "OPEN"
+    assert client.detach(twist=-1).state == "DETACHED" and left.twist == -1
+    client.close_on_object("branch")
+    assert right.state == "HOLDING" and client.state("branch").width == pytest.approx(0.012, abs=1e-3)
+    assert client.open("right").state == "OPEN" and client.open("tomato").state == "OPEN"
+    with pytest.raises(ValueError, match="unknown gripper"):
+        client.state("middle")
+    with pytest.raises(ValueError, match="tomato_arm"):
+        client.bind("middle")
 
 
 def test_opening_until_clear_returns_on_the_way_and_the_jaws_go_on_opening(rig):

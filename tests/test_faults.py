@@ -150,11 +150,12 @@ def test_an_attempt_away_from_home_does_not_start(rig, store, scenes):
 
 
 def test_missing_heartbeat(rig, store, scenes):
-    rig.grippers["branch"].inject("mute_heartbeat")
+    node = rig.grippers[scenes[0].branch_arm]  # the end effector that is to hold the branch
+    node.inject("mute_heartbeat")
     try:
         att, _ = harvest_with(rig, store, scenes[0], "heartbeat")
     finally:
-        rig.grippers["branch"].inject("clear")
+        node.inject("clear")
     assert att.outcome == "failed"
     assert att.failure_state in ("PREPARE", "PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE"), att
     assert "branch" in (att.failure_cause or "").lower() or "heartbeat" in (att.failure_cause or "").lower(), att

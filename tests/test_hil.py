@@ -56,11 +56,12 @@ def test_a_full_harvest(rig, scenes):
 
 
 def test_gripper_stall_fails_with_its_cause_and_recovers(rig, scenes):
-    rig.grippers["tomato"].inject("stall")
+    node = rig.grippers[scenes[1].tomato_arm]  # the end effector that is to take the fruit
+    node.inject("stall")
     try:
         att = attempt(rig, scenes[1], "t1")
     finally:
-        rig.grippers["tomato"].inject("clear")
+        node.inject("clear")
     assert att.outcome == "failed" and att.failure_state == "PICK" and "STALL" in att.failure_cause
     rig.harvester.grippers.reset("tomato")
     assert score(rig, attempt(rig, scenes[1], "t1b"))["success"]

@@ -37,6 +37,26 @@ def test_without_a_dwell_the_scene_ends_as_the_arms_arrive_and_idle_scenes_time_
     assert stuck.update(AWAY, False, 101.0) == (False, True) and stuck.elapsed(101.0, False) == 101.0
 
 
+def test_a_scene_timed_from_its_first_look_leaves_out_the_pause_before_it():
+    """The controller pauses 1 s after the plant is put there, looks, and is home 9 s after the
+    look: 9 s from the first look (a look from the scene before does not count; the time-outs
+    still run from when the plant was put there)."""
+    c = SceneClock(10.0, scene_timeout=100.0, advance_on_home=True, from_first_look=True)
+    c.looked(9.5)  # the last scene's
+    assert c.start == 10.0
+    c.looked(11.0)
+    c.looked(14.0)  # a later look keeps the first
+    c.update(AWAY, False, 12.0)
+    assert c.update(HOME, True, 20.0) == (True, False) and c.elapsed(20.0, True) == 9.0
+    c.next(30.0)
+    assert c.first_look is None and c.start == 30.0
+    plain = SceneClock(10.0, advance_on_home=True)
+    plain.looked(11.0)
+    plain.update(AWAY, False, 12.0)
+    assert plain.update(HOME, True, 20.0) == (True, False) and plain.elapsed(20.0, True) == 10.0
+    assert SceneClock(0.0, scene_timeout=5.0, from_first_look=True).update(HOME, False, 6.0) == (False, True)
+
+
 def test_a_scenes_render_wait_is_that_of_the_attempts_begun_within_it():
     from rig.bench_truss import render_wait
 

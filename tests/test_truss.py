@@ -13,6 +13,9 @@ from sim.scene import Obstacle
 from sim.scenebank import load_or_sample
 from sim.truss import PULL_M, TWIST_RAD, TrussPhysics, hand_truss
 
+#: the two grippers' jaws, named for what they do in these tests (the same end effector each)
+JAWS = ("branch", "tomato")
+
 OPEN = 0.12  # m, the firmware's open jaw width (firmware_stubs.gripper.OPEN_WIDTH)
 
 
@@ -48,7 +51,7 @@ def run(ph: TrussPhysics, tcp, widths, seconds: float, twist=None, force=None) -
 
 def test_the_truss_hangs_as_sampled_and_springs_back_after_a_load(scene):
     tcp, w = {"tomato": far(), "branch": far()}, {"tomato": OPEN, "branch": OPEN}
-    with TrussPhysics(scene, sleep=False) as ph:
+    with TrussPhysics(scene, sleep=False, grippers=JAWS) as ph:
         run(ph, tcp, w, 1.0)
         assert ph.fruit_displacement(0) < 1e-3 and ph.peduncle_deflection() < 1e-3  # the rest pose
         run(ph, tcp, w, 1.0, force=(0.0, 0.0, -5.0))  # 5 N more on the fruit
@@ -62,12 +65,12 @@ def test_a_fruit_stays_on_below_the_threshold_and_comes_off_above_it(scene):
     tcp, w = {"tomato": far(), "branch": far()}, {"tomato": OPEN, "branch": OPEN}
     weight = 9.81 * 1000 * 4 / 3 * np.pi * scene.tomato_radius ** 3
     below = 0.4 * (scene.truss.detach_force - weight)  # a step load overshoots up to twice its static force
-    with TrussPhysics(scene, sleep=False) as ph:
+    with TrussPhysics(scene, sleep=False, grippers=JAWS) as ph:
         run(ph, tcp, w, 3.0)
         assert not ph.detached  # gravity alone
         run(ph, tcp, w, 2.0, force=(0.0, 0.0, -below))
         assert not ph.detached
-    with TrussPhysics(scene, sleep=False) as ph:
+    with TrussPhysics(scene, sleep=False, grippers=JAWS) as ph:
         run(ph, tcp, w, 1.0, force=(0.0, 0.0, -1.5 * scene.truss.detach_force))
         assert ph.detached == {0}
         run(ph, tcp, w, 0.5)
@@ -77,7 +80,7 @@ def test_a_fruit_stays_on_below_the_threshold_and_comes_off_above_it(scene):
 def test_jaws_closed_on_the_peduncle_hold_it_and_opening_releases_it(scene):
     tcp = goal_tcp(scene)
     tcp["tomato"] = far()
-    with TrussPhysics(scene) as ph:
+    with TrussPhysics(scene, grippers=JAWS) as ph:
         run(ph, tcp, {"tomato": OPEN, "branch": OPEN}, 0.2)
         got = ph.between_jaws("branch")
         assert got is not None and got[0] == "peduncle"
@@ -99,7 +102,7 @@ def test_jaws_closed_on_nothing_report_nothing(scene):
     tcp = goal_tcp(scene)
     empty = tcp["tomato"].copy()
     empty[:3, 3] += (0.0, 0.0, 0.4)  # 40 cm above the fruit
-    with TrussPhysics(scene) as ph:
+    with TrussPhysics(scene, grippers=JAWS) as ph:
         run(ph, {"tomato": empty, "branch": far()}, {"tomato": OPEN, "branch": OPEN}, 0.1)
         assert ph.between_jaws("tomato") is None
         assert ph.grasp("tomato") is None and ph.holding("tomato") is None
@@ -113,7 +116,7 @@ def test_a_leaf_between_the_jaws_is_a_leaf(scene):
     r = tcp[:3, :3] @ np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]])  # blade normal along the jaw axis
     quat = p.getQuaternionFromAxisAngle(*_axis_angle(r))
     s.obstacles.append(Obstacle("leaf.test", "leaf", "leaflet", tuple(pos), tuple(quat), (0.03, 0.02, 0.005)))
-    with TrussPhysics(s) as ph:
+    with TrussPhysics(s, grippers=JAWS) as ph:
         run(ph, {"tomato": tcp, "branch": far()}, {"tomato": OPEN, "branch": OPEN}, 0.1)
         got = ph.between_jaws("tomato")
         assert got is not None and got[0] == "leaf"
@@ -132,7 +135,7 @@ def test_a_stalk_between_a_pad_and_the_fruit_is_closed_on_with_the_fruit(scene, 
     r = tcp[:3, :3] @ np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]])
     quat = p.getQuaternionFromAxisAngle(*_axis_angle(r))
     s.obstacles.append(Obstacle("stem.test", "stem", "leaflet", tuple(pos), tuple(quat), (0.03, 0.02, 0.004)))
-    with TrussPhysics(s) as ph:
+    with TrussPhysics(s, grippers=JAWS) as ph:
         run(ph, {"tomato": tcp, "branch": far()}, {"tomato": OPEN, "branch": OPEN}, 0.1)
         kind, width = ph.between_jaws("tomato")
         assert kind == "fruit:0"
@@ -148,7 +151,7 @@ def _axis_angle(r: np.ndarray) -> tuple[list[float], float]:
 def _pick(scene, hold_branch: bool) -> TrussPhysics:
     """Jaws closed on the fruit (and on the peduncle if `hold_branch`), then the DETACH twist."""
     tcp = goal_tcp(scene)
-    ph = TrussPhysics(scene)
+    ph = TrussPhysics(scene, grippers=JAWS)
     w = {"tomato": OPEN, "branch": OPEN}
     run(ph, tcp, w, 0.2)
     fruit = ph.between_jaws("tomato")
@@ -178,7 +181,7 @@ def test_the_physics_is_cheap_enough_for_the_rig_thread(scene):
     import time
 
     tcp = goal_tcp(scene)
-    with TrussPhysics(scene) as ph:
+    with TrussPhysics(scene, grippers=JAWS) as ph:
         t0 = time.process_time()
         run(ph, tcp, {"tomato": OPEN, "branch": OPEN}, 1.0)  # jaws at the targets: awake
         cpu = time.process_time() - t0
@@ -205,7 +208,7 @@ def test_jaws_off_the_fruits_centre_close_where_they_touch_it_not_on_the_rays_ch
     off its stalk."""
     tcp = goal_tcp(scene)["tomato"].copy()
     tcp[:3, 3] += 0.006 * tcp[:3, 1] + 0.008 * tcp[:3, 2]
-    with TrussPhysics(scene) as ph:
+    with TrussPhysics(scene, grippers=JAWS) as ph:
         run(ph, {"tomato": tcp, "branch": far()}, {"tomato": OPEN, "branch": OPEN}, 0.1)
         kind, width = ph.between_jaws("tomato")
         assert kind == "fruit:0"
@@ -230,7 +233,7 @@ def test_a_brisk_twist_off_below_what_friction_holds_keeps_the_fruit_in_the_hand
     the fruit stays in the jaws; the constraint's give while the pads swing, far below the 24 N
     that friction holds, is not the fruit sliding out."""
     tcp = goal_tcp(scene)
-    with TrussPhysics(scene) as ph:
+    with TrussPhysics(scene, grippers=JAWS) as ph:
         w = grip_both(ph, tcp, tomato_force=20.0)
         n = int(0.2 / ph.dt)
         for k in range(1, n + 1):
@@ -242,7 +245,7 @@ def test_a_pull_beyond_what_friction_holds_draws_the_fruit_out_of_the_jaws(scene
     """Gripped with 2 N a pad (2.4 N of friction, far below the pedicel's 20 N), a 5 cm pull with
     the branch held slides the fruit out: the grasp is let go and the pedicel holds."""
     tcp = goal_tcp(scene)
-    with TrussPhysics(scene) as ph:
+    with TrussPhysics(scene, grippers=JAWS) as ph:
         w = grip_both(ph, tcp, tomato_force=2.0)
         pulled = dict(tcp)
         pulled["tomato"] = tcp["tomato"].copy()

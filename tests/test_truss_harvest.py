@@ -246,13 +246,15 @@ def test_a_truss_harvest_on_the_rig_picks_and_brings_both_arms_home():
         assert res.home_s is not None and res.seconds > res.home_s
         q = rig.emu.shared.q
         assert np.abs(q - DEFAULT_MODEL.home_dual()).max() < np.radians(2.0)
-        assert rig.grippers["branch"].state == "OPEN" and rig.grippers["tomato"].state == "OPEN"
+        tomato = rig.grippers[res.fruits[0].tomato_arm]
+        branch = rig.grippers[other_arm(res.fruits[0].tomato_arm)]
+        assert branch.state == "OPEN" and tomato.state == "OPEN"
         # the tomato jaws closed from where the approach pre-shaped them (this scene's fruit is too
         # big for less than wide open), the branch jaws from wide open
         target = res.fruits[0].target
-        assert rig.grippers["tomato"].closed_from == [
+        assert tomato.closed_from == [
             pytest.approx(min(preshape_width(target["tomato_radius"]), OPEN_WIDTH), abs=2e-3)]
-        assert rig.grippers["branch"].closed_from == [pytest.approx(OPEN_WIDTH, abs=2e-3)]
+        assert branch.closed_from == [pytest.approx(OPEN_WIDTH, abs=2e-3)]
     finally:
         rig.close()
 
@@ -411,7 +413,7 @@ def test_a_later_fruit_that_fails_is_left_and_the_truss_goes_on():
         assert res.fruits[1].phases["recovery"] == "bin"
         assert len(res.fruits) == 3 and res.outcome == "done", (res.end_cause, outcomes)  # two picked: enough
         assert res.picked >= 2 and len(rig.picked_fruits) >= 2
-        assert rig.grippers["branch"].state == "OPEN"  # let go only at the end
+        assert rig.grippers[other_arm(res.fruits[0].tomato_arm)].state == "OPEN"  # let go only at the end
     finally:
         rig.close()
 

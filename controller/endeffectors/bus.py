@@ -13,7 +13,8 @@ import can
 import cantools
 
 DBC_PATH = Path(__file__).with_name("endeffector.dbc")
-NODES = {"branch": "BRANCH", "tomato": "TOMATO"}  # gripper name → DBC message prefix
+#: end effector node (the arm it is on) → DBC message prefix; both arms carry the same end effector
+NODES = {"left": "LEFT", "right": "RIGHT"}
 
 
 @dataclass

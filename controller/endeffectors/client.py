@@ -3,6 +3,10 @@
 A python-can Notifier delivers frames to `_on_message` on its own thread; the state of each
 gripper is kept with timestamps (time.monotonic). A node whose heartbeat is older than
 `heartbeat_timeout` is reported lost.
+
+Both arms carry the same end effector, one node each ("left", "right": the arm it is on). An
+attempt gives one the fruit and the other the branch (`bind`, from the arms' assignment); the
+commands and queries take a role ("tomato", "branch") or a node.
 """
 
 from __future__ import annotations
@@ -54,19 +58,26 @@ def wire_width_mm(width: float | None) -> float:
     return 0.0 if mm > WIRE_WIDTH_MAX_MM else max(mm, 0.5)
 
 
+#: what an end effector does in an attempt
+ROLES = ("tomato", "branch")
+
+
 class EndEffectorClient:
     """Both grippers on one bus."""
 
     RESEND_S = 0.3  # s without an echo before a command frame is repeated
 
     def __init__(self, bus_config: BusConfig | None = None, bus: can.BusABC | None = None,
-                 heartbeat_timeout: float = 0.35) -> None:
+                 heartbeat_timeout: float = 0.35, tomato_arm: str = "right") -> None:
+        """`tomato_arm`: the arm whose end effector takes the fruit until `bind` says otherwise."""
         self.codec = Codec()
         self.bus = bus or open_bus(bus_config or BusConfig())
         self._own_bus = bus is None
         self.heartbeat_timeout = heartbeat_timeout
-        self.grippers = {"branch": GripperState(), "tomato": GripperState()}
+        self.grippers = {"left": GripperState(), "right": GripperState()}  # by node
+        self.roles: dict[str, str] = {}  # role → node
         self._lock = threading.Condition()
+        self.bind(tomato_arm)
         self._seq = 0
         self.resent = 0  # command frames sent again for want of an echo
         #: called every ≤ 50 ms while a command waits for its gripper (the service pets its
@@ -108,14 +119,32 @@ class EndEffectorClient:
     def stop(self) -> None:
         pass
 
+    # ------------------------------------------------------------------ roles
+    def bind(self, tomato_arm: str) -> None:
+        """The end effector on `tomato_arm` ("left" | "right") takes the fruit and the other one
+        the branch, for the roles the commands and queries name from now on."""
+        if tomato_arm not in self.grippers:
+            raise ValueError(f"tomato_arm must be one of {sorted(self.grippers)}, not {tomato_arm!r}")
+        other = next(n for n in self.grippers if n != tomato_arm)
+        with self._lock:
+            self.roles = {"tomato": tomato_arm, "branch": other}
+
+    def node(self, name: str) -> str:
+        """The node (the arm it is on) that `name`, a role ("tomato", "branch") or a node, means now."""
+        if name in self.roles:
+            return self.roles[name]
+        if name in self.grippers:
+            return name
+        raise ValueError(f"unknown gripper {name!r}: a role ({', '.join(ROLES)}) or a node ({', '.join(self.grippers)})")
+
     # ------------------------------------------------------------------ queries
     def alive(self, node: str) -> bool:
-        g = self.grippers[node]
+        g = self.grippers[self.node(node)]
         return g.heartbeat_stamp > 0 and time.monotonic() - g.heartbeat_stamp < self.heartbeat_timeout
 
     def state(self, node: str) -> GripperState:
         with self._lock:
-            g = self.grippers[node]
+            g = self.grippers[self.node(node)]
             return GripperState(g.state, g.object, g.width, g.force, g.seq_echo, g.fault, g.status_stamp,
                                 g.heartbeat_stamp, g.heartbeats)
 
@@ -146,7 +175,7 @@ class EndEffectorClient:
             with self._lock:
                 self._seq = (self._seq + 1) % 256
                 seq = self._seq
-        msg = self.codec.encode(node, "CMD", Command=command, ForcePct=int(force_pct), Seq=seq,
+        msg = self.codec.encode(self.node(node), "CMD", Command=command, ForcePct=int(force_pct), Seq=seq,
                                 Width=wire_width_mm(width), Twist=int(twist < 0))
         try:
             self.bus.send(msg, timeout=0.1)
@@ -169,7 +198,7 @@ class EndEffectorClient:
         deadline = t_sent + timeout
         with self._lock:
             while True:
-                g = self.grippers[node]
+                g = self.grippers[self.node(node)]
                 if g.seq_echo != seq and time.monotonic() - t_sent >= self.RESEND_S:
                     self.send(node, command, force_pct, seq=seq, width=width, twist=twist)
                     self.resent += 1
@@ -219,7 +248,7 @@ class EndEffectorClient:
     def reset(self, node: str, timeout: float = 1.0) -> GripperState:
         s = self.execute(node, "RESET", {"OPEN", "HOLDING", "CLOSED_EMPTY"}, timeout)
         with self._lock:
-            self.grippers[node].fault = "NONE"
+            self.grippers[self.node(node)].fault = "NONE"
         return s
 
     def close(self) -> None:
