@@ -232,7 +232,8 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
                                       "own path, walked faster (at most the arms' 180 deg/s with "
                                       "safety.max_joint_step_deg and rates.loop_hz)", rng(1, 6)),
         "preshape_jaws": Key(bool, True, "each approach takes the tomato jaws to the fruit's width and 1.5 cm each "
-                             "side, not wide open, while the arms move: the close that follows is shorter"),
+                             "side, and the first the branch jaws to 4.5 cm, not wide open, while the arms "
+                             "move: the closes that follow are shorter"),
         "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin, a fruit in "
                                   "hand (deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
         "home_speed_deg_s": Key(float, 150.0, "truss mode: joint speed of the branch arm's way home once it has let "

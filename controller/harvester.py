@@ -94,8 +94,9 @@ class HarvestConfig:
     #: the goal hint goes around the plant the look's depth cloud shows (controller/route.py;
     #: config `harvest.route`; policies whose observation has the goal hint)
     route: bool = True
-    #: each approach takes the tomato jaws to a width round the fruit (`preshape_width`; config
-    #: `harvest.preshape_jaws`), not wide open: the close is shorter
+    #: each approach takes the tomato jaws to a width round the fruit (`preshape_width`) and the
+    #: first one the branch jaws round the peduncle (`BRANCH_PRESHAPE_M`; config
+    #: `harvest.preshape_jaws`), not wide open: the closes are shorter
     preshape_jaws: bool = True
     rate_hz: float = DEFAULT_TASK.rate_hz
     realtime: bool = False
@@ -126,16 +127,22 @@ class Attempt:
     trace: list = field(default_factory=list)  # measured joints during the approach (rad)
 
 
-#: m: how far the pre-shaped tomato jaws stand off the fruit, each side (the TCP's close-in
-#: radius, 1 cm, and the perception's error on the fruit's radius)
+#: m: how far the pre-shaped jaws stand off what they are to close on, each side (the TCP's
+#: close-in radius, 1 cm, and the perception's error on the fruit's radius)
 PRESHAPE_MARGIN_M = 0.015
+#: m: the thickest peduncle the branch jaws are pre-shaped for (ApproachLimits: 8-15 mm)
+PEDUNCLE_MAX_M = 0.015
 
 
 def preshape_width(tomato_radius: float) -> float:
     """The jaw width (m) an approach pre-shapes the tomato gripper to: the fruit's diameter (from
-    `tomato_radius`, m) and `PRESHAPE_MARGIN_M` each side. (The branch jaws stay wide open: pads
-    narrowed round the peduncle met the fruits that hang beside the hold, and closed on one.)"""
+    `tomato_radius`, m) and `PRESHAPE_MARGIN_M` each side."""
     return 2.0 * float(tomato_radius) + 2.0 * PRESHAPE_MARGIN_M
+
+
+#: m: the jaw width the first approach pre-shapes the branch gripper to: the thickest peduncle's
+#: and `PRESHAPE_MARGIN_M` each side
+BRANCH_PRESHAPE_M = PEDUNCLE_MAX_M + 2.0 * PRESHAPE_MARGIN_M
 
 
 def thinned(points: list[np.ndarray], speed: float, period: float) -> list[np.ndarray]:
@@ -202,6 +209,9 @@ class Harvester:
         self.builder = ObservationBuilder(layout, self.kin, route=DEFAULT_ROUTE if self.cfg.route else None)
         #: the plant as the last PERCEIVE saw it (the obstacle layout's, and the routing goal hint's)
         self.look_cloud: ObstacleCloud | None = None
+        #: m: the width each gripper's jaws came in at on its last approach (None: wide open);
+        #: at the plant they open no wider (`_open_at_plant`)
+        self.came_in: dict[str, float | None] = {}
         self.models = models or {}
         self.on_status = on_status or (lambda s: None)
         self.healthy = healthy or (lambda: None)
@@ -640,11 +650,14 @@ class Harvester:
 
     def _ready_jaws(self, gripper: str, target: Target) -> None:
         """`gripper`'s jaws ready for the approach: jaws that are not open (holding, closed,
-        faulted) are opened before the arms move; the tomato gripper's open ones are sent to
-        `preshape_width` round the fruit (`cfg.preshape_jaws`) and move while the arms do; others
-        are waited for until wide open (still opening from the last drop or release)."""
+        faulted) are opened before the arms move; open ones are sent round what they are to close
+        on (`cfg.preshape_jaws`: the tomato's to `preshape_width`, the branch's to
+        `BRANCH_PRESHAPE_M`) and move while the arms do; without it they are waited for until wide
+        open (still opening from the last drop or release)."""
         st = self.grippers.state(gripper).state
-        width = preshape_width(target.tomato_radius) if self.cfg.preshape_jaws and gripper == "tomato" else None
+        width = None if not self.cfg.preshape_jaws else \
+            preshape_width(target.tomato_radius) if gripper == "tomato" else BRANCH_PRESHAPE_M
+        self.came_in[gripper] = width
         if width is not None and st in ("OPEN", "OPENING"):
             self._gripper(lambda: self.grippers.preshape(gripper, width))
         elif st != "OPEN":
@@ -719,6 +732,12 @@ class Harvester:
         except DriverError:
             pass
 
+    def _open_at_plant(self, gripper: str, timeout: float = 1.5) -> None:
+        """Open `gripper` where it stands among the plant: as wide as its jaws came in on the last
+        approach (the space they passed through), not wider, where their pads would sweep into
+        the fruits beside; wide open when they came in so. GripperError as `open`."""
+        self.grippers.open(gripper, timeout=timeout, width=self.came_in.get(gripper))
+
     def _recover(self, path: list[np.ndarray]) -> str:
         """After a failure: halt, open both grippers, and back out along the approach if the arms
         allow. Returns what came of it: "home", "not moved" (nothing to undo), "stopped" (the
@@ -728,7 +747,7 @@ class Harvester:
             return "stopped"  # the service is stopping: everything halts where it is (no more motion)
         for g in ("tomato", "branch"):
             try:
-                self.grippers.open(g, timeout=1.5)
+                self._open_at_plant(g)
             except GripperError:
                 pass
         if path:

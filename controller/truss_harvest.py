@@ -341,7 +341,7 @@ class TrussHarvester(Harvester):
         branch arm keeps still where it holds). Returns "bin" or "stuck: <why>"."""
         self._halt()
         try:
-            self.grippers.open("tomato", timeout=1.5)
+            self._open_at_plant("tomato")
         except GripperError:
             pass
         t_end = time.monotonic() + self.cfg.recover_pause_s
@@ -445,19 +445,19 @@ class TrussHarvester(Harvester):
                 self._ahead = self._start_look(q)
         return watch
 
-    def _open_clear(self, gripper: str, held: float) -> None:
+    def _open_clear(self, gripper: str, held: float, width: float | None = None) -> None:
         """Open `gripper` until what it held, `held` (m) wide, is clear of its jaws
-        (`JAW_CLEARANCE_M` wider); they go on opening."""
-        self._gripper(lambda: self.grippers.open(gripper, clear=held + JAW_CLEARANCE_M))
+        (`JAW_CLEARANCE_M` wider); they go on opening, to `width` (m; None: wide open)."""
+        self._gripper(lambda: self.grippers.open(gripper, clear=held + JAW_CLEARANCE_M, width=width))
 
     def _release_and_home(self, res: TrussHarvest, branch_path: list[np.ndarray]) -> None:
         """The truss is done: RELEASE the peduncle, and the branch arm goes HOME."""
         t0 = time.monotonic()
         self.state = "RELEASE"
         self.on_status("RELEASE")
-        # the arm backs out once the jaws are clear of the peduncle; they go on opening on the way
-        # (it came in with them wide open, so what else lies between them is met only later)
-        self._open_clear("branch", self.grippers.state("branch").width)
+        # the arm backs out once the jaws are clear of the peduncle; they go on opening on the way,
+        # as wide as they came in (wider, among the truss's fruits, the pads would sweep into them)
+        self._open_clear("branch", self.grippers.state("branch").width, self.came_in.get("branch"))
         q, _, _ = self._joints()
         tomato_arm = res.fruits[-1].tomato_arm  # the first fruit may have taken tries
         branch_arm = other_arm(tomato_arm)

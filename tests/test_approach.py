@@ -97,6 +97,7 @@ class FakeGrippers:
     def __init__(self) -> None:
         self.calls: list[tuple[str, str]] = []
         self.twists: list[int] = []  # each DETACH's way
+        self.opened_to: list[tuple[str, float | None]] = []  # each OPEN's width (None: wide open)
         self.states = {"tomato": "OPEN", "branch": "OPEN"}
 
     def bind(self, tomato_arm: str) -> None:
@@ -113,6 +114,7 @@ class FakeGrippers:
 
     def open(self, node: str, timeout: float = 2.0, clear: float | None = None, width: float | None = None) -> None:
         self.calls.append(("open", node))
+        self.opened_to.append((node, width))
         self.states[node] = "OPEN"
 
     def preshape(self, node: str, width: float) -> None:
@@ -158,7 +160,8 @@ def localizer_for(tomato: np.ndarray, branch: np.ndarray):
     return Localizer
 
 
-def make_harvester(camera_age: float = 0.0, start: np.ndarray | None = None, policy=None):
+def make_harvester(camera_age: float = 0.0, start: np.ndarray | None = None, policy=None,
+                   config: HarvestConfig | None = None):
     tomato, branch, _ = reachable_targets()
     tomato[1] = max(tomato[1], branch[1] + 0.01)  # the paper's rule then gives the tomato to the left arm
     arms = DualArmDriver(FakeArm("left", (HOME if start is None else start)[:6]),
@@ -166,7 +169,7 @@ def make_harvester(camera_age: float = 0.0, start: np.ndarray | None = None, pol
     arms.startup()
     grippers = FakeGrippers()
     h = Harvester(arms, grippers, FakeCamera(camera_age), policy or hint_policy(), localizer_for(tomato, branch),
-                  config=HarvestConfig())
+                  config=config or HarvestConfig())
     return h, arms, grippers
 
 
@@ -315,10 +318,10 @@ def test_a_harvest_runs_every_state_and_returns_home():
     assert att.outcome == "success", (att.failure_state, att.failure_cause)
     assert list(att.timings) == ["PERCEIVE", "ASSIGN", "APPROACH", "STABILIZE", "PICK", "RETREAT", "RELEASE", "HOME"]
     assert att.tomato_arm == "left"
-    # the assigned arm's end effector takes the fruit; the approach pre-shapes its jaws round it,
-    # the branch jaws stay wide open
-    assert grippers.calls == [("bind", "left"), ("preshape", "tomato"), ("close", "branch"), ("close", "tomato"),
-                              ("detach", "tomato"), ("open", "branch"), ("open", "tomato")]
+    # the assigned arm's end effector takes the fruit; the approach pre-shapes the jaws round what
+    # each is to close on
+    assert grippers.calls == [("bind", "left"), ("preshape", "tomato"), ("preshape", "branch"), ("close", "branch"),
+                              ("close", "tomato"), ("detach", "tomato"), ("open", "branch"), ("open", "tomato")]
     assert grippers.twists == [1] and att.phases["twist"] == 1  # no other fruit seen: the positive way
     assert np.abs(arms.joints() - HOME).max() < math.radians(0.5)
     assert h.state == "IDLE"
@@ -338,6 +341,28 @@ def test_arms_away_from_home_are_refused_before_perceiving():
     att = h.harvest("fake-away")
     assert att.failure_state == "PREPARE" and "from home" in att.failure_cause
     assert "PERCEIVE" not in att.timings and all(not a.commands for a in arms.arms.values())
+
+
+def test_the_jaws_open_among_the_plant_only_as_wide_as_they_came_in():
+    """A failed close: the recovery opens each gripper to the width its jaws came in at (their
+    pads would sweep into the fruits beside if wider); without pre-shaped jaws, wide open."""
+    from controller.endeffectors.client import GripperError
+    from controller.harvester import BRANCH_PRESHAPE_M, preshape_width
+
+    for preshape in (True, False):
+        h, _, grippers = make_harvester(config=HarvestConfig(preshape_jaws=preshape))
+
+        def close_on_nothing(node: str, timeout: float = 2.0, **_) -> None:
+            grippers.calls.append(("close", node))
+            if node == "tomato":
+                raise GripperError("tomato gripper closed on nothing")
+            grippers.states[node] = "HOLDING"
+        grippers.close_on_object = close_on_nothing
+        att = h.harvest("fake-miss")
+        assert (att.failure_state, att.phases["recovery"]) == ("PICK", "home"), (att.failure_cause, att.phases)
+        r = att.target["tomato_radius"]
+        assert grippers.opened_to == ([("tomato", pytest.approx(preshape_width(r))), ("branch", BRANCH_PRESHAPE_M)]
+                                      if preshape else [("tomato", None), ("branch", None)])
 
 
 def test_a_refused_command_mid_approach_halts_and_the_recovery_backs_out_home():

@@ -11,7 +11,7 @@ import pytest
 from controller.approach import ApproachController, ApproachLimits, Reading
 from controller.classes import CLASS_TOMATO, RIPENESS
 from controller.expert import hint_policy
-from controller.harvester import preshape_width
+from controller.harvester import BRANCH_PRESHAPE_M, preshape_width
 from controller.observation import ObservationBuilder
 from controller.perception import Localizer, NoTarget, Target
 from controller.records import RecordStore, truss_summary
@@ -249,12 +249,12 @@ def test_a_truss_harvest_on_the_rig_picks_and_brings_both_arms_home():
         tomato = rig.grippers[res.fruits[0].tomato_arm]
         branch = rig.grippers[other_arm(res.fruits[0].tomato_arm)]
         assert branch.state == "OPEN" and tomato.state == "OPEN"
-        # the tomato jaws closed from where the approach pre-shaped them (this scene's fruit is too
-        # big for less than wide open), the branch jaws from wide open
+        # both jaws closed from where the approach pre-shaped them (this scene's fruit is too big for
+        # less than wide open)
         target = res.fruits[0].target
         assert tomato.closed_from == [
             pytest.approx(min(preshape_width(target["tomato_radius"]), OPEN_WIDTH), abs=2e-3)]
-        assert branch.closed_from == [pytest.approx(OPEN_WIDTH, abs=2e-3)]
+        assert branch.closed_from == [pytest.approx(BRANCH_PRESHAPE_M, abs=2e-3)]
     finally:
         rig.close()
 
