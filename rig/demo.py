@@ -215,8 +215,10 @@ def _picture_truss(rig: SimulatedRig, scene, res, path: Path, rec: dict) -> None
     _camera_view(fig.add_subplot(1, 2, 1), scene, f"camera view, truss of scene {scene.seed}")
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
     kin = rig.kin
+    # the roles the harvester gave the arms (its last try at the first fruit's; the truss keeps them)
+    tomato_arm = next((a.tomato_arm for a in reversed(res.fruits) if a.tomato_arm), scene.tomato_arm)
     for k, arm in enumerate(("left", "right")):
-        role = "tomato" if arm == scene.tomato_arm else "branch"
+        role = "tomato" if arm == tomato_arm else "branch"
         for i, a in enumerate(res.fruits):
             if not a.trace:
                 continue
@@ -259,7 +261,7 @@ def _picture(rig: SimulatedRig, scene, att, path: Path, rec: dict) -> None:
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
     for k, arm in enumerate(("left", "right")):
         p = kin.tcp(arm, q[:, 6 * k: 6 * k + 6])[:, :3, 3]
-        role = "tomato" if arm == scene.tomato_arm else "branch"
+        role = "tomato" if arm == (att.tomato_arm or scene.tomato_arm) else "branch"  # as the harvester gave them
         ax3.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:red" if role == "tomato" else "tab:green",
                  label=f"{arm} arm TCP ({role})")
     ax3.scatter(*scene.tomato_center, color="red", s=80)
