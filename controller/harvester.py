@@ -91,6 +91,9 @@ class HarvestConfig:
     home_speed: float = math.radians(150)
     #: truss mode: take the next fruit's look on the way to the bin (controller/lookahead.py)
     look_ahead: bool = True
+    #: truss mode: the tomato arm stops short of the first fruit until the branch is held, then
+    #: takes it from a fresh look (config `harvest.hold_first`; `TrussHarvester._reach`)
+    hold_first: bool = True
     #: the goal hint goes around the plant the look's depth cloud shows (controller/route.py;
     #: config `harvest.route`; policies whose observation has the goal hint)
     route: bool = True
@@ -244,8 +247,11 @@ class Harvester:
         return time.monotonic()
 
     def _leave(self, state: str, t0: float, attempt: Attempt) -> None:
-        attempt.timings[state] = round(time.monotonic() - t0, 4)
-        if attempt.timings[state] > self.cfg.timeouts.get(state, math.inf):
+        took = time.monotonic() - t0
+        # a state entered twice in one attempt (a truss's first fruit: two looks, two approaches)
+        # counts both times; each time has its own time-out
+        attempt.timings[state] = round(attempt.timings.get(state, 0.0) + took, 4)
+        if took > self.cfg.timeouts.get(state, math.inf):
             raise AttemptFailed(state, "timeout")
 
     def _joints(self) -> tuple[np.ndarray, float, dict]:
@@ -326,18 +332,26 @@ class Harvester:
         self._check_home()
         target = self._perceive(att)
         self._check_interrupt("PERCEIVE")
+        self._assign(att, target)
+        self._approach(att, target, path)
+        self._stabilize(att)
+        return target
+
+    def _assign(self, att: Attempt, target: Target) -> None:
+        """ASSIGN: the arm that takes the fruit (the paper's rule), its end effector bound to it."""
         t0 = self._enter("ASSIGN", att)
         att.tomato_arm = assign_arms(target.tomato_center, target.branch_point)
         self.grippers.bind(att.tomato_arm)  # that arm's end effector takes the fruit, the other's the branch
         self._leave("ASSIGN", t0, att)
         self._check_interrupt("ASSIGN")
-        self._approach(att, target, path)
+
+    def _stabilize(self, att: Attempt) -> None:
+        """STABILIZE: the branch gripper closes on the peduncle (`cfg.stabilize`)."""
         t0 = self._enter("STABILIZE", att)
         if self.cfg.stabilize:
             self._gripper(lambda: self.grippers.close_on_object("branch", timeout=self.cfg.timeouts["STABILIZE"]))
         self._leave("STABILIZE", t0, att)
         self._check_interrupt("STABILIZE")
-        return target
 
     def _check_fruit_in_hand(self, state: str) -> None:
         """After the pick's retreat the tomato gripper still holds something (DETACHED or
@@ -638,7 +652,7 @@ class Harvester:
         att.phases["close_in_cycles"] = ctl.close_in_cycles
         att.loop = stats.report()
         att.phases.update({f"{k}_ms": v for k, v in loop.timer.stats().items()})
-        att.timings["APPROACH"] = round(time.monotonic() - t0, 4)
+        att.timings["APPROACH"] = round(att.timings.get("APPROACH", 0.0) + time.monotonic() - t0, 4)
         if ctl.status is not None:
             faults = self.arms.faults()
             if faults:

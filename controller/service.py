@@ -321,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
                            return_speed=math.radians(cfg["harvest"]["return_speed_deg_s"]),
                            home_speed=math.radians(cfg["harvest"]["home_speed_deg_s"]),
                            look_ahead=cfg["harvest"]["look_ahead"], route=cfg["harvest"]["route"],
-                           preshape_jaws=cfg["harvest"]["preshape_jaws"],
+                           preshape_jaws=cfg["harvest"]["preshape_jaws"], hold_first=cfg["harvest"]["hold_first"],
                            tracking=TrackingLimits.from_config(cfg["tracking"]),
                            approach=ApproachLimits(policy_steps=cfg["harvest"]["policy_steps_per_cycle"]))
         wd = Watchdog()

@@ -85,6 +85,9 @@ class BenchOptions:
                          "harvest.route)", flag="--no-route")
     preshape: bool = option(True, "truss: the approaches leave the jaws wide open, not pre-shaped round what "
                             "they close on (config harvest.preshape_jaws)", flag="--no-preshape")
+    hold_first: bool = option(True, "truss: both arms reach the first fruit and its hold together, not the "
+                              "tomato arm only once the branch is held (config harvest.hold_first)",
+                              flag="--no-hold-first")
 
 
 def cmd_demo(o: DemoOptions) -> int:
@@ -168,7 +171,8 @@ def _bench_hil(o: BenchOptions) -> int:
         res = bench_truss(seeds(o.seeds or "1000000:20"), out, policy, seg, tier=tier, order=o.order,
                           stabilize=o.stabilize, return_speed_deg_s=o.return_speed_deg_s,
                           home_speed_deg_s=o.home_speed_deg_s, look_ahead=o.look_ahead,
-                          route=o.route, policy_steps_per_cycle=o.policy_steps_per_cycle, preshape=o.preshape)
+                          route=o.route, policy_steps_per_cycle=o.policy_steps_per_cycle, preshape=o.preshape,
+                          hold_first=o.hold_first)
         write_json(res, o.json or str(out / "truss.json"))
         return 0
     if o.what == "hil" and (o.perturb_camera_mm > 0 or o.perception_noise_mm is not None):

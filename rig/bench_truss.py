@@ -59,12 +59,14 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
                 order: str = "top-down", stabilize: bool = True, scene_timeout: float = 100.0,
                 progress: bool = True, return_speed_deg_s: float | None = None,
                 home_speed_deg_s: float | None = None, look_ahead: bool = True,
-                route: bool = True, policy_steps_per_cycle: int | None = None, preshape: bool = True) -> dict:
+                route: bool = True, policy_steps_per_cycle: int | None = None, preshape: bool = True,
+                hold_first: bool = True) -> dict:
     """Harvest the truss of each seed of `tier` through the HIL stack; returns the report.
     `return_speed_deg_s`, `home_speed_deg_s`, `look_ahead`, `route`, `policy_steps_per_cycle`,
     `preshape`: the service's `harvest.return_speed_deg_s` and `harvest.home_speed_deg_s` (None:
     the schema's), `harvest.look_ahead`, `harvest.route`,
-    `harvest.policy_steps_per_cycle` (None: the schema's) and `harvest.preshape_jaws`."""
+    `harvest.policy_steps_per_cycle` (None: the schema's), `harvest.preshape_jaws` and
+    `harvest.hold_first`."""
 
     from controller.records import RecordStore, truss_summary
 
@@ -74,7 +76,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
                     rig_args=("--tier", tier, "--truss", "--idle-timeout", "25", "--home-dwell",
                               str(HOME_DWELL_S), "--time-from-look"),
                     harvest={"mode": "truss", "truss_order": order, "look_ahead": look_ahead, "route": route,
-                             "preshape_jaws": preshape,
+                             "preshape_jaws": preshape, "hold_first": hold_first,
                              **({} if return_speed_deg_s is None else {"return_speed_deg_s": return_speed_deg_s}),
                              **({} if home_speed_deg_s is None else {"home_speed_deg_s": home_speed_deg_s}),
                              **({} if policy_steps_per_cycle is None else
@@ -100,6 +102,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
         "look_ahead": look_ahead,
         "route": route,
         "preshape_jaws": preshape,
+        "hold_first": hold_first,
         "policy_steps_per_cycle": policy_steps_per_cycle or defaults()["harvest"]["policy_steps_per_cycle"],
         "policy": str(policy), "segmenter": str(segmenter) if segmenter else "simulator mask",
         "trusses": len(scenes),

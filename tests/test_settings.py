@@ -168,3 +168,4 @@ def test_the_harvest_config_defaults_are_the_schemas():
         h["truss_max_fruits"], h["truss_max_failures"], h["truss_first_tries"], h["truss_fruit_tries"])
     assert math.isclose(hc.return_speed, math.radians(h["return_speed_deg_s"]))
     assert math.isclose(hc.home_speed, math.radians(h["home_speed_deg_s"]))
+    assert hc.hold_first == h["hold_first"] and hc.preshape_jaws == h["preshape_jaws"]
