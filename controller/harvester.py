@@ -93,7 +93,7 @@ class HarvestConfig:
     look_ahead: bool = True
     #: truss mode: the tomato arm stops short of the first fruit until the branch is held, then
     #: takes it from a fresh look (config `harvest.hold_first`; `TrussHarvester._reach`)
-    hold_first: bool = True
+    hold_first: bool = False
     #: the goal hint goes around the plant the look's depth cloud shows (controller/route.py;
     #: config `harvest.route`; policies whose observation has the goal hint)
     route: bool = True

@@ -85,9 +85,8 @@ class BenchOptions:
                          "harvest.route)", flag="--no-route")
     preshape: bool = option(True, "truss: the approaches leave the jaws wide open, not pre-shaped round what "
                             "they close on (config harvest.preshape_jaws)", flag="--no-preshape")
-    hold_first: bool = option(True, "truss: both arms reach the first fruit and its hold together, not the "
-                              "tomato arm only once the branch is held (config harvest.hold_first)",
-                              flag="--no-hold-first")
+    hold_first: bool = option(False, "truss: the tomato arm waits short of the first fruit until the branch is "
+                              "held, then takes it from a fresh look (config harvest.hold_first)")
 
 
 def cmd_demo(o: DemoOptions) -> int:

@@ -60,7 +60,7 @@ def bench_truss(seeds: list[int], out_dir: Path, policy: Path, segmenter: Path |
                 progress: bool = True, return_speed_deg_s: float | None = None,
                 home_speed_deg_s: float | None = None, look_ahead: bool = True,
                 route: bool = True, policy_steps_per_cycle: int | None = None, preshape: bool = True,
-                hold_first: bool = True) -> dict:
+                hold_first: bool = False) -> dict:
     """Harvest the truss of each seed of `tier` through the HIL stack; returns the report.
     `return_speed_deg_s`, `home_speed_deg_s`, `look_ahead`, `route`, `policy_steps_per_cycle`,
     `preshape`: the service's `harvest.return_speed_deg_s` and `harvest.home_speed_deg_s` (None:

@@ -18,6 +18,7 @@ from controller.records import RecordStore, truss_summary
 from controller.robot_model import DEFAULT_MODEL
 from controller.safety import SafetyLimits
 from controller.task import other_arm
+from controller.truss_harvest import WAIT_SHORT_M
 from firmware_stubs.gripper import OPEN_WIDTH
 
 
@@ -214,15 +215,19 @@ def test_an_older_database_gains_the_truss_table_and_keeps_its_rows(tmp_path):
 
 
 def test_a_truss_harvest_on_the_rig_picks_and_brings_both_arms_home():
-    """A one-fruit truss (a simple scene): the pick, the tomato arm to the bin alone, the second
-    look (taken on the way to the bin, once the arm no longer hides the truss) finds nothing
-    left, the branch arm lets go and comes home."""
-    from rig.hil import SimulatedRig
+    """A one-fruit truss (a simple scene), `hold_first`: the tomato arm waits short of the fruit
+    while the branch is closed on, then takes it from a fresh look; the pick, the tomato arm to the bin
+    alone, the next look (taken on the way to the bin, once the arm no longer hides the truss)
+    finds nothing left, the branch arm lets go and comes home."""
+    import dataclasses
+
+    from rig.hil import SimulatedRig, hil_harvest_config
     from sim.scenebank import load_or_sample
 
     rig = SimulatedRig(render_process=True)
     try:
-        h = rig.connect_controller(hint_policy(), truss=True)
+        cfg = dataclasses.replace(hil_harvest_config(), hold_first=True)
+        h = rig.connect_controller(hint_policy(), config=cfg, truss=True)
         scene = load_or_sample([1_000_000])[0]
         rig.load(scene)
         time.sleep(0.1)
@@ -233,9 +238,20 @@ def test_a_truss_harvest_on_the_rig_picks_and_brings_both_arms_home():
             looks.append((dict(att.phases), ahead.look.q.copy() if ahead.look else None))
             return got
         h._taken_ahead = spy
+        waited, stabilize = [], h._stabilize
+
+        def spy_hold(att):  # where the tomato TCP stands as the branch jaws close
+            q = rig.emu.shared.q
+            k = 0 if att.tomato_arm == "left" else 1
+            waited.append(float(np.linalg.norm(h.kin.tcp(att.tomato_arm, q[6 * k: 6 * k + 6])[:3, 3]
+                                               - np.asarray(scene.tomato_center))))
+            stabilize(att)
+        h._stabilize = spy_hold
         res = h.harvest_truss("t")
         assert res.outcome == "done", (res.end_cause, [(a.failure_state, a.failure_cause) for a in res.fruits])
         assert res.picked == 1 and rig.picked and len(res.fruits) == 1
+        # short of the fruit by its radius and WAIT_SHORT_M, within the close-in's 1 cm
+        assert waited and waited[0] > scene.tomato_radius + WAIT_SHORT_M - 0.012, waited
         assert len(looks) == 1 and looks[0][0]["look_ahead"] == "taken", looks
         # asked for on the way: the tomato arm still away from the bin, and not in front of the truss
         q_asked = looks[0][1]
