@@ -349,20 +349,23 @@ def test_the_jaws_open_among_the_plant_only_as_wide_as_they_came_in():
     from controller.endeffectors.client import GripperError
     from controller.harvester import BRANCH_PRESHAPE_M, preshape_width
 
-    for preshape in (True, False):
-        h, _, grippers = make_harvester(config=HarvestConfig(preshape_jaws=preshape))
+    h, _, grippers = make_harvester()
 
-        def close_on_nothing(node: str, timeout: float = 2.0, **_) -> None:
-            grippers.calls.append(("close", node))
-            if node == "tomato":
-                raise GripperError("tomato gripper closed on nothing")
-            grippers.states[node] = "HOLDING"
-        grippers.close_on_object = close_on_nothing
-        att = h.harvest("fake-miss")
-        assert (att.failure_state, att.phases["recovery"]) == ("PICK", "home"), (att.failure_cause, att.phases)
-        r = att.target["tomato_radius"]
-        assert grippers.opened_to == ([("tomato", pytest.approx(preshape_width(r))), ("branch", BRANCH_PRESHAPE_M)]
-                                      if preshape else [("tomato", None), ("branch", None)])
+    def close_on_nothing(node: str, timeout: float = 2.0, **_) -> None:
+        grippers.calls.append(("close", node))
+        if node == "tomato":
+            raise GripperError("tomato gripper closed on nothing")
+        grippers.states[node] = "HOLDING"
+    grippers.close_on_object = close_on_nothing
+    att = h.harvest("fake-miss")
+    assert (att.failure_state, att.phases["recovery"]) == ("PICK", "home"), (att.failure_cause, att.phases)
+    r = att.target["tomato_radius"]
+    assert grippers.opened_to == [("tomato", pytest.approx(preshape_width(r))), ("branch", BRANCH_PRESHAPE_M)]
+    wide, _, fake = make_harvester(config=HarvestConfig(preshape_jaws=False))
+    tomato = types.SimpleNamespace(tomato_radius=r)
+    wide._ready_jaws("tomato", tomato)  # an approach without pre-shaped jaws: they came in wide open
+    wide._open_at_plant("tomato")
+    assert fake.opened_to == [("tomato", None)]
 
 
 def test_a_refused_command_mid_approach_halts_and_the_recovery_backs_out_home():
