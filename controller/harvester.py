@@ -328,13 +328,18 @@ class Harvester:
         """PREPARE, PERCEIVE, ASSIGN, APPROACH and STABILIZE: from home to both arms at their
         targets, the branch held (`cfg.stabilize`); `path` receives the approach. Returns the
         perceived target; AttemptFailed on the way."""
+        target = self._look_from_home(att)
+        self._assign(att, target)
+        self._approach(att, target, path)
+        self._stabilize(att)
+        return target
+
+    def _look_from_home(self, att: Attempt) -> Target:
+        """PREPARE and PERCEIVE: the arms ready at home, the target of a fresh look."""
         self.prepare()
         self._check_home()
         target = self._perceive(att)
         self._check_interrupt("PERCEIVE")
-        self._assign(att, target)
-        self._approach(att, target, path)
-        self._stabilize(att)
         return target
 
     def _assign(self, att: Attempt, target: Target) -> None:

@@ -159,10 +159,7 @@ class TrussHarvester(Harvester):
         `path` receives both approaches. Returns the target the tomato arm reached."""
         if not (self.cfg.hold_first and self.cfg.stabilize):
             return super()._reach(att, path)
-        self.prepare()
-        self._check_home()
-        target = self._perceive(att)
-        self._check_interrupt("PERCEIVE")
+        target = self._look_from_home(att)
         self._assign(att, target)
         arm = att.tomato_arm
         a = approach_vector(DEFAULT_MODEL, arm, target.tomato_center, PITCHES[0])
