@@ -35,6 +35,13 @@ def rot_z(a: np.ndarray | float) -> np.ndarray:
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
+def rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
+    """The rotation by `angle` (rad, right hand) about the unit vector `axis` (Rodrigues)."""
+    a = np.asarray(axis, dtype=float)
+    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
 def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
     """Fixed-axis X-Y-Z roll-pitch-yaw (rad, shape (..., 3)) to R = Rz(yaw) Ry(pitch) Rx(roll)."""
     rpy = np.asarray(rpy, dtype=float)

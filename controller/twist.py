@@ -14,6 +14,8 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from controller.kinematics import rot_axis
+
 #: rad: how far a DETACH turns the wrist (the end effector's datasheet; the rig's gripper turns
 #: the same, `sim.truss.TWIST_RAD`)
 DETACH_TURN_RAD = 1.4
@@ -31,13 +33,8 @@ def swing(approach: np.ndarray, fruit: np.ndarray, radius: float, way: int) -> n
     a = np.asarray(approach, float) / max(float(np.linalg.norm(approach)), 1e-9)
     pivot = np.asarray(fruit, float) + UP * (radius + PIVOT_ABOVE_M)
     arm = np.asarray(fruit, float) - pivot
-    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    out = []
-    for s in range(1, SWING_POINTS + 1):
-        th = way * DETACH_TURN_RAD * s / SWING_POINTS
-        r = np.eye(3) + math.sin(th) * k + (1.0 - math.cos(th)) * (k @ k)
-        out.append(pivot + r @ arm)
-    return np.array(out)
+    return np.array([pivot + rot_axis(a, way * DETACH_TURN_RAD * s / SWING_POINTS) @ arm
+                     for s in range(1, SWING_POINTS + 1)])
 
 
 def clearance(path: np.ndarray, radius: float, others: Iterable[dict]) -> float:

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
+from controller.kinematics import rot_axis
 from sim.scene import Fruit, Scene, Truss
 
 FRUIT_DENSITY = 1000.0  # kg/m³ (a tomato is mostly water)
@@ -374,9 +375,7 @@ class TrussPhysics:
         if not twist:
             return pos, rot
         pivot = self._bend_frame(tcp, width)[0]
-        axis = rot[:, 2]
-        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-        r = np.eye(3) + math.sin(twist) * k + (1 - math.cos(twist)) * (k @ k)
+        r = rot_axis(rot[:, 2], twist)
         return pivot + r @ (pos - pivot), r @ rot
 
     def between_jaws(self, gripper: str) -> tuple[str, float] | None:
