@@ -418,7 +418,9 @@ class TrussPhysics:
         if "leaf" in found:
             return "leaf", max(found.values())
         kind = max(found, key=lambda k: found[k])
-        if kind.startswith("fruit:"):  # jaws close on a fruit where they touch it (a stem is clamped)
+        # jaws close where both pads touch what they close on: closed to the rays' chord they press
+        # into it (a fruit is crushed off its stalk; the peduncle, clamped there, jolts the truss)
+        if kind.startswith("fruit:"):
             return kind, self._touch_width(gripper, sorted(parts[kind] | stacked))
         return kind, found[kind]
 
@@ -449,6 +451,7 @@ class TrussPhysics:
         if kind == "peduncle":
             body, link = self.body, self._nearest_segment(gripper)
             cap_f, cap_t = BRANCH_HOLD_N, BRANCH_HOLD_N * 0.05
+            self._stop_truss()
         elif kind.startswith("fruit:"):
             i = int(kind.split(":")[1])
             body, link = (self.free_fruit[i], -1) if i in self.free_fruit else (self.body, self.fruit_link[i])
@@ -458,6 +461,16 @@ class TrussPhysics:
             return kind  # pinched, not held
         self._attach(gripper, kind, body, link, cap_f, cap_t)
         return kind
+
+    def _stop_truss(self) -> None:
+        """Every joint of the truss at rest where it is: the clamp takes the truss as the pads'
+        squeeze leaves it. A fixed constraint made on a peduncle still moving under the pads stops
+        it within one physics step, and the solver's impulse through the stiff chain jolts every
+        pedicel (0.84 of a fruit's detach force on seed 1,000,014, no pad near it); a real clamp's
+        pads give and take that motion up over milliseconds."""
+        for j in self.joints:
+            st = p.getJointStateMultiDof(self.body, j, physicsClientId=self.cid)
+            p.resetJointStateMultiDof(self.body, j, st[0], [0.0] * len(st[1]), physicsClientId=self.cid)
 
     def _nearest_segment(self, gripper: str) -> int:
         centre = self._pad_pose[gripper][0]
@@ -611,8 +624,19 @@ class TrussPhysics:
             dm = float(np.linalg.norm(spring - self._bias[j]))
             if self._force_lp[k] / t.detach_force + dm / t.detach_torque >= 1.0:
                 self.breaks.append({"fruit": k, "pull": round(self._force_lp[k] / t.detach_force, 3),
-                                    "bend": round(dm / t.detach_torque, 3), "pads_on_it": self._pads_on(k)})
+                                    "bend": round(dm / t.detach_torque, 3), "pads_on_it": self._pads_on(k),
+                                    "pads_touch": self._pads_touch()})
                 self._detach(k)
+
+    def _pads_touch(self) -> dict[str, list[str]]:
+        """What of the truss each gripper's pads touch now (the parts' names), held parts left out."""
+        out = {}
+        for g, pair in self.pads.items():
+            names = {self._names.get((self.body, c[4]), "stalk") for pad in pair
+                     for c in p.getContactPoints(pad, self.body, physicsClientId=self.cid)}
+            if names:
+                out[g] = sorted(names)
+        return out
 
     def _pads_on(self, k: int) -> list[str]:
         """The grippers whose pads touch fruit k, or its stalk, now."""
@@ -677,6 +701,11 @@ class TrussPhysics:
             st = p.getLinkState(self.body, self.fruit_link[i], computeForwardKinematics=1, physicsClientId=self.cid)
             pos, orn = st[0], st[1]
         return np.array(pos), np.array(orn)
+
+    def pedicel_loads(self) -> np.ndarray:
+        """Each pedicel's pull beyond the one it carries in the sampled pose, low-passed as the
+        break test reads it, as a share of the truss's detach force (n_fruits,)."""
+        return self._force_lp / self.truss.detach_force
 
     def fruit_displacement(self, i: int) -> float:
         """How far fruit i's centre is from where the scene put it (m)."""

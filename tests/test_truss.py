@@ -98,6 +98,30 @@ def test_jaws_closed_on_the_peduncle_hold_it_and_opening_releases_it(scene):
         assert ph.holding("branch") is None and ph.peduncle_deflection() < 0.5 * held
 
 
+def test_clamping_the_peduncle_of_a_heavy_truss_breaks_no_fruit():
+    """Jaws at an eight-fruit truss's hold closing on its peduncle and clamping it: the truss
+    settles without a jolt (a clamp made on the peduncle while the closing pads still moved it
+    once broke a fruit off at 0.84 of its detach force with no pad near it), and the clamp holds."""
+    scene = load_or_sample([1_000_014], tier="greenhouse")[0]
+    tcp = goal_tcp(scene)
+    tcp["tomato"] = far()
+    with TrussPhysics(scene, sleep=False, grippers=JAWS) as ph:
+        w = {"tomato": OPEN, "branch": 0.045}  # pre-shaped (controller.harvester.BRANCH_PRESHAPE_M)
+        run(ph, tcp, w, 0.5)
+        kind, width = ph.between_jaws("branch")
+        assert kind == "peduncle"
+        for k in range(1, 25):  # closed in 0.1 s
+            w["branch"] = 0.045 + (width - 0.045) * k / 24
+            ph.step(tcp, w, ph.dt)
+        assert ph.grasp("branch") == "peduncle" and ph.holding("branch") == "peduncle"
+        peak = np.zeros(len(ph.knuckle_link))
+        for _ in range(480):  # 2 s held
+            ph.step(tcp, w, ph.dt)
+            peak = np.maximum(peak, ph.pedicel_loads())
+        assert not ph.breaks and peak.max() < 0.5, (ph.breaks, peak)
+        assert ph.holding("branch") == "peduncle"
+
+
 def test_jaws_closed_on_nothing_report_nothing(scene):
     tcp = goal_tcp(scene)
     empty = tcp["tomato"].copy()
