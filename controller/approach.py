@@ -107,15 +107,24 @@ class ApproachController:
     def __init__(self, policy: Callable[[np.ndarray], np.ndarray], builder: ObservationBuilder,
                  tomato_center: np.ndarray, branch_point: np.ndarray, tomato_arm: str, q0: np.ndarray,
                  limits: ApproachLimits, safety: SafetyLimits, period: float, held: str | None = None,
-                 tick: Callable[[], None] | None = None, obstacles: ObstacleCloud | None = None) -> None:
+                 tick: Callable[[], None] | None = None, obstacles: ObstacleCloud | None = None,
+                 wait_short: float | None = None) -> None:
         """`held`: an arm ("left" or "right") that keeps still (it holds the truss between picks);
-        its target is wherever its TCP is at `q0`, and only the other arm moves. `tick()`: called
+        its target is wherever its TCP is at `q0`, and only the other arm moves. `wait_short` (m):
+        the tomato arm stops once its TCP comes this close to the tomato centre and keeps still
+        there while the branch arm goes on to its target (the approach is done when that one is;
+        the policy sees the fruit as its target all the way, as on a full approach). `tick()`: called
         while the observation's slow set-up runs (`ObservationBuilder.prepare`), e.g. the watchdog.
         `obstacles`: the obstacle cloud of the look the targets come from, targets still in it (the
         ``obstacle`` layout's observation needs it, a routing goal hint goes around it; the targets'
         surroundings are taken out here)."""
         self.policy, self.builder, self.limits = policy, builder, limits
         self.held = held
+        if wait_short is not None and held is not None:
+            raise ValueError("an approach with a held arm has no arm to wait short")
+        self.wait_short = wait_short
+        #: the arm that stopped short (`wait_short`) and keeps still, once it has
+        self.waiting: str | None = None
         if held is not None:
             k = 0 if held == "left" else 1
             tcp = builder.kin.tcp(held, np.asarray(q0, float)[6 * k: 6 * k + 6])[:3, 3]
@@ -175,7 +184,8 @@ class ApproachController:
         for _ in range(lim.policy_steps - 1):
             if not np.all(np.isfinite(q)) or \
                     float(np.abs(q - self.smoother.position).max()) + dq_max > lim.max_lead or \
-                    self._tcp_error(q) <= lim.stop_radius:
+                    self._tcp_error(q) <= lim.stop_radius or \
+                    (self.waiting is None and self._wait_if_short(q)):  # it stops here: no further
                 break
             try:
                 o = self.builder.build(q, self.tomato_center, self.branch_point, self.tomato_arm)
@@ -186,13 +196,28 @@ class ApproachController:
         return total
 
     def _still(self, dq: np.ndarray) -> np.ndarray:
-        """`dq` with the held arm's deltas zeroed (nothing moves it)."""
-        if self.held is None:
+        """`dq` with the held arm's and the waiting arm's deltas zeroed (nothing moves them)."""
+        still = [a for a in (self.held, self.waiting) if a is not None]
+        if not still:
             return dq
-        k = 0 if self.held == "left" else 1
         dq = np.array(dq, dtype=float)
-        dq[6 * k: 6 * k + 6] = 0.0
+        for arm in still:
+            k = 0 if arm == "left" else 1
+            dq[6 * k: 6 * k + 6] = 0.0
         return dq
+
+    def _wait_if_short(self, q12: np.ndarray) -> bool:
+        """Stop the tomato arm at joints `q12` once its TCP is within `wait_short` of the tomato
+        centre; while it waits, its target is where its TCP stands at `q12`. Returns whether it waits."""
+        if self.wait_short is None:
+            return False
+        k = 0 if self.tomato_arm == "left" else 1
+        tcp = self.builder.kin.tcp(self.tomato_arm, np.asarray(q12, float)[6 * k: 6 * k + 6])[:3, 3]
+        if self.waiting is None and float(np.linalg.norm(tcp - self.tomato_center)) <= self.wait_short:
+            self.waiting = self.tomato_arm
+        if self.waiting is not None:
+            self.targets[self.tomato_arm] = tcp
+        return self.waiting is not None
 
     def tcp_distances(self, q12: np.ndarray | None = None) -> list[float]:
         """Each TCP's distance to its target (m, left then right) at joints `q12` (default: the
@@ -228,7 +253,8 @@ class ApproachController:
         if not (np.isfinite(tc).all() and np.isfinite(bp).all()):
             return False
         self.tomato_center, self.branch_point = tc, bp
-        self.targets = {self.tomato_arm: tc, other_arm(self.tomato_arm): bp}
+        self.targets = {self.tomato_arm: tc if self.waiting is None else self.targets[self.tomato_arm],
+                        other_arm(self.tomato_arm): bp}
         return True
 
     def update(self, r: Reading, timer: PhaseTimer | None = None) -> np.ndarray:
@@ -269,6 +295,7 @@ class ApproachController:
     def _advance(self, q_target: np.ndarray, q_meas: np.ndarray) -> None:
         lim = self.limits
         if self.phase in (Phase.POLICY, Phase.CLOSE_IN):
+            self._wait_if_short(q_target)
             err = self._tcp_error(q_target)
             if self.phase is Phase.POLICY and err <= lim.stop_radius:
                 self.phase = Phase.CLOSE_IN

@@ -234,10 +234,9 @@ SCHEMA: dict[str, dict[str, Key] | dict] = {
         "preshape_jaws": Key(bool, True, "each approach takes the tomato jaws to the fruit's width and 1.5 cm each "
                              "side, and the first the branch jaws to 4.5 cm, not wide open, while the arms "
                              "move: the closes that follow are shorter"),
-        "hold_first": Key(bool, False, "truss mode: the tomato arm waits short of the first fruit until the branch "
-                          "is held, then takes it from a fresh look (the branch jaws centring the peduncle move "
-                          "the truss; a fruit between the tomato jaws then is pulled off); costs a look and an "
-                          "approach"),
+        "hold_first": Key(bool, False, "truss mode: the tomato arm stops on its way to the first fruit 5 cm from it "
+                          "until the branch is held, then goes on (the branch jaws centring the peduncle move "
+                          "the truss; a fruit between the tomato jaws then is pulled off)"),
         "return_speed_deg_s": Key(float, 90.0, "truss mode: joint speed of the ways back to the bin, a fruit in "
                                   "hand (deg/s; the arms are rated for 180)", rng(10.0, 180.0)),
         "home_speed_deg_s": Key(float, 150.0, "truss mode: joint speed of the branch arm's way home once it has let "

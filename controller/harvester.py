@@ -382,7 +382,8 @@ class Harvester:
         q, _, _ = self._joints()
         k = 0 if att.tomato_arm == "left" else 1
         tcp = self.kin.tcp(att.tomato_arm, q[6 * k: 6 * k + 6])
-        way = twist_way(tcp[:3, 2], tcp[:3, 3], target.tomato_radius, target.details.get("truss_fruits", []))
+        way = twist_way(tcp[:3, 2], tcp[:3, 3], target.tomato_radius, target.details.get("truss_fruits", []),
+                        jaw=tcp[:3, 0])
         att.phases["twist"] = way
         self._gripper(lambda: self.grippers.detach(timeout=self.cfg.timeouts["PICK"], twist=way))
 
@@ -567,12 +568,15 @@ class Harvester:
         if dev > self.cfg.home_tol:
             raise AttemptFailed("PREPARE", f"arms {math.degrees(dev):.1f} deg from home: move them home first")
 
-    def _approach(self, att: Attempt, target: Target, path: list[np.ndarray], held: str | None = None) -> None:
+    def _approach(self, att: Attempt, target: Target, path: list[np.ndarray], held: str | None = None,
+                  wait_short: float | None = None, began: float | None = None) -> None:
         """Stream the approach controller until the arms rest at the targets or it halts.
         `path` receives every commanded point (the way back), also when this fails. `held`: the
-        arm that keeps still where it holds the truss (`ApproachController`)."""
+        arm that keeps still where it holds the truss; `wait_short` (m): how close to the tomato
+        centre the tomato arm stops (`ApproachController`). `began` (monotonic s): this goes on
+        with an approach that began then on the same look (its frame's age is checked as of then)."""
         t0 = self._enter("APPROACH", att)
-        age = time.monotonic() - self._perceived_at
+        age = (t0 if began is None else began) - self._perceived_at
         if not age <= self.cfg.safety.max_perception_age:
             raise AttemptFailed("APPROACH", f"{Status.HALT_STALE_PERCEPTION.value}: the target is from a frame "
                                             f"{age:.2f} s old")
@@ -582,7 +586,7 @@ class Harvester:
         ctl = ApproachController(self.policy, self.builder, target.tomato_center, target.branch_point,
                                  att.tomato_arm, q0, self.cfg.approach, self.cfg.safety,
                                  period=1.0 / self.cfg.rate_hz, held=held, tick=self.healthy,
-                                 obstacles=self.look_cloud)
+                                 obstacles=self.look_cloud, wait_short=wait_short)
         goal = self.builder.goal
         if goal is not None and goal.route_spec is not None and self.look_cloud is not None:
             # how each arm goes round the plant (controller/route.py), and what finding it took
@@ -718,7 +722,11 @@ class Harvester:
             if self.stop_requested:
                 raise AttemptFailed(state_name, "stop requested")
             if any(s.estop or s.protective_stop or not s.link_ok for s in states.values()):
-                raise AttemptFailed(state_name, "arm fault during motion")
+                why = [f"{arm}: " + ("e-stop" if s.estop else "protective stop" if s.protective_stop else "link lost")
+                       for arm, s in states.items() if s.estop or s.protective_stop or not s.link_ok]
+                faults = self.arms.faults()
+                raise AttemptFailed(state_name, "arm fault during motion (" + "; ".join(why) + ")"
+                                    + (f" {faults}" if faults else ""))
             if age > self.cfg.safety.max_state_age:
                 raise AttemptFailed(state_name, f"state {age * 1e3:.0f} ms old during motion")
             nxt = next(it, None)

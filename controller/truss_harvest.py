@@ -27,7 +27,6 @@ fruits were picked before it. Every motion goes through the same safety guard an
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -41,8 +40,6 @@ from controller.endeffectors.client import GripperError
 from controller.harvester import Attempt, AttemptFailed, Harvester, backout_path, paced, thinned
 from controller.lookahead import LookAhead
 from controller.perception import NoTarget, Target
-from controller.pregrasp import PITCHES
-from controller.reach import approach_vector
 from controller.robot_model import DEFAULT_MODEL
 from controller.smoothing import Smoother
 from controller.task import other_arm
@@ -70,8 +67,8 @@ MAX_WEAK_FITS = 4
 #: m: at the bin, the fruit drops once the jaws are this much wider than they held it (1.5 cm a
 #: side); the arm moves on from there while they go on opening (each approach starts with them open)
 JAW_CLEARANCE_M = 0.03
-#: m: with `harvest.hold_first`, how far short of the first fruit's front the tomato TCP waits while
-#: the branch closes (the pads reach 2 cm ahead of it: 3 cm clear of the fruit)
+#: m: with `harvest.hold_first`, how near the first fruit's front the tomato TCP stops on its way in
+#: and waits while the branch closes (the pads reach 2 cm ahead of it: 3 cm clear of the fruit)
 WAIT_SHORT_M = 0.05
 
 
@@ -152,34 +149,22 @@ class TrussHarvester(Harvester):
 
     def _reach(self, att: Attempt, path: list[np.ndarray]) -> Target:
         """A truss's first fruit: as `Harvester._reach`, or, with `cfg.hold_first` (and the branch
-        to be held), the tomato arm first stops `WAIT_SHORT_M` short of the fruit on its approach
-        line while the branch arm reaches the hold and closes on it (the branch jaws centring the
-        peduncle move the truss; a fruit already between the tomato jaws is pulled off its
-        pedicel), then a fresh look of the held truss and the tomato arm's approach alone take it.
-        `path` receives both approaches. Returns the target the tomato arm reached."""
+        to be held), the tomato arm first stops on its way in, once its TCP comes within
+        `WAIT_SHORT_M` of the fruit's front, while the branch arm reaches the hold and closes on it
+        (the branch jaws centring the peduncle move the truss; a fruit already between the tomato
+        jaws is pulled off its pedicel), then goes on alone, the branch arm held, to the fruit as
+        the look saw it: the same approach, in two parts (the frame's age is that of its start).
+        `path` receives both parts. Returns the target."""
         if not (self.cfg.hold_first and self.cfg.stabilize):
             return super()._reach(att, path)
         target = self._look_from_home(att)
         self._assign(att, target)
-        arm = att.tomato_arm
-        a = approach_vector(DEFAULT_MODEL, arm, target.tomato_center, PITCHES[0])
-        short = dataclasses.replace(target, tomato_center=target.tomato_center
-                                    - (target.tomato_radius + WAIT_SHORT_M) * a)
-        self._approach(att, short, path)
+        began = time.monotonic()
+        self._approach(att, target, path, wait_short=target.tomato_radius + WAIT_SHORT_M)
         self._stabilize(att)
-        q, _, _ = self._joints()
-        tool = self.kin.tcp(arm, _half(q, arm))[:3, 3]
-        nxt = self._perceive_next(att, target.details.get("peduncle_points", np.zeros((0, 3))),
-                                  np.asarray(target.branch_point, float), self.cfg.truss_order, tool,
-                                  memory=target.details.get("truss_fruits", []))
-        if nxt is None:
-            raise AttemptFailed("PERCEIVE", f"the held truss shows no fruit to pick ({self._why_none})")
-        self._check_interrupt("PERCEIVE")
         self._check_holding()
-        self._approach(att, nxt, path, held=other_arm(arm))
-        # the truss as the first look saw it: its peduncle, for the later fruits' looks
-        nxt.details.setdefault("peduncle_points", target.details.get("peduncle_points", np.zeros((0, 3))))
-        return nxt
+        self._approach(att, target, path, held=other_arm(att.tomato_arm), began=began)
+        return target
 
     def harvest_truss(self, truss_id: str) -> TrussHarvest:
         """Pick every fruit of the truss in view whose ripeness `cfg.pick` allows, at most

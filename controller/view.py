@@ -2,8 +2,8 @@
 
 The truss harvest takes its next look while the tomato arm is still on its way to the bin
 (`controller.lookahead`), but only once that arm no longer hides the truss: no link of the arm,
-padded, covers the truss's box in the image while lying nearer the camera than the truss's far
-side. Robot frame, m; pixels of the camera's image.
+padded, covers a point of the truss (a fruit, the hold, its peduncle), padded by a fruit's
+radius, in the image while lying nearer the camera than the truss's far side. Robot frame, m; pixels of the camera's image.
 """
 
 from __future__ import annotations
@@ -28,9 +28,11 @@ def _samples(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
 def arm_hides(kin: DualArmKinematics, q12: np.ndarray, arm: str, region: np.ndarray, intr: Intrinsics,
               cam_to_robot: np.ndarray, arm_margin: float = ARM_MARGIN,
               region_margin: float = REGION_MARGIN) -> bool:
-    """True when `arm`'s links at `q12` (rad; capsules padded by `arm_margin`, m) cover part of the
-    image box of the `region` points (N, 3, robot frame, m; padded by `region_margin`) from in front
-    of the region's farthest point. A region wholly behind the camera is hidden."""
+    """True when `arm`'s links at `q12` (rad; capsules padded by `arm_margin`, m) cover, nearer the
+    camera than the region's far side, part of the image disc of any of the `region` points (N, 3,
+    robot frame, m; each padded by `region_margin`, as its square in the image). The arm may pass
+    between the truss's fruits in the picture without hiding one. A region wholly behind the
+    camera is hidden."""
     region = np.asarray(region, float).reshape(-1, 3)
     if not len(region):
         raise ValueError("an empty region")
@@ -40,7 +42,7 @@ def arm_hides(kin: DualArmKinematics, q12: np.ndarray, arm: str, region: np.ndar
         return True
     uv, z = uv[ahead], z[ahead]
     pad = region_margin * intr.fx / z
-    lo, hi = (uv - pad[:, None]).min(0), (uv + pad[:, None]).max(0)
+    lo, hi = uv - pad[:, None], uv + pad[:, None]  # each point's square (N, 2)
     far = float(z.max()) + region_margin
     k = 0 if arm == "left" else 1
     capsules = link_capsules(kin, q12)
@@ -52,9 +54,10 @@ def arm_hides(kin: DualArmKinematics, q12: np.ndarray, arm: str, region: np.ndar
         if not near.any():
             continue
         puv, pz = puv[near], pz[near]
-        rad = (r + arm_margin) * intr.fx / pz
-        hit = (puv[:, 0] + rad >= lo[0]) & (puv[:, 0] - rad <= hi[0]) & \
-              (puv[:, 1] + rad >= lo[1]) & (puv[:, 1] - rad <= hi[1])
+        rad = ((r + arm_margin) * intr.fx / pz)[:, None]
+        # every sample against every point's square: (samples, points)
+        hit = (puv[:, None, 0] + rad >= lo[None, :, 0]) & (puv[:, None, 0] - rad <= hi[None, :, 0]) & \
+              (puv[:, None, 1] + rad >= lo[None, :, 1]) & (puv[:, None, 1] - rad <= hi[None, :, 1])
         if hit.any():
             return True
     return False

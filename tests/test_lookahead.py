@@ -84,3 +84,16 @@ def test_a_look_ahead_too_old_for_the_approach_is_not_taken():
     got = Harvester._taken_ahead(h, att, young, time.monotonic() + 2.0)
     assert got is not None and att.phases["look_ahead"] == "taken" and np.array_equal(h._look_q, np.ones(12))
     assert h.last_camera[1] is CAM
+
+
+def test_an_arm_between_two_fruits_in_the_picture_hides_neither():
+    """Two fruits 50 cm apart across the image: an arm reaching between them hides neither (the
+    box round both would have it hide the truss); a point where it reaches is hidden."""
+    pair = np.array([[0.55, -0.25, 0.30], [0.55, 0.25, 0.30]])
+    between = np.array([0.55, 0.05, 0.30])
+    for arm in ("left", "right"):
+        k = 0 if arm == "left" else 1
+        q = HOME.copy()
+        q[6 * k: 6 * k + 6] = solve_pregrasp(KIN, arm, between, back=0.0).q
+        assert not arm_hides(KIN, q, arm, pair, Intrinsics(), CAM)
+        assert arm_hides(KIN, q, arm, np.vstack([pair, [between]]), Intrinsics(), CAM)

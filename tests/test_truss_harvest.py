@@ -50,6 +50,34 @@ def test_the_held_arm_never_moves_while_the_other_reaches(sampler):
                            SafetyLimits(), period=1 / 30, held="left")
 
 
+def test_the_tomato_arm_waiting_short_stops_there_while_the_branch_arm_arrives(sampler):
+    scene = sampler.sample(1_000_030)
+    builder = ObservationBuilder("relative")
+    q0 = DEFAULT_MODEL.home_dual().copy()
+    centre, short = np.asarray(scene.tomato_center), scene.tomato_radius + WAIT_SHORT_M
+    ctl = ApproachController(hint_policy(), builder, centre, np.asarray(scene.branch_point), scene.tomato_arm,
+                             q0, ApproachLimits(), SafetyLimits(), period=1 / 30, wait_short=short)
+    t = 0 if scene.tomato_arm == "left" else 1
+    q, stood = q0.copy(), None
+    for _ in range(600):
+        q = ctl.update(_reading(q))
+        if ctl.waiting is not None and stood is None:
+            stood = ctl.guard.q_cmd[6 * t: 6 * t + 6].copy()
+        if stood is not None:  # from the cycle it stopped, the tomato arm is commanded nowhere else
+            assert np.abs(ctl.guard.q_cmd[6 * t: 6 * t + 6] - stood).max() < 1e-9
+        if ctl.finished:
+            break
+    assert ctl.status is None and ctl.finished and ctl.waiting == scene.tomato_arm
+    d = float(np.linalg.norm(builder.kin.tcp(scene.tomato_arm, q[6 * t: 6 * t + 6])[:3, 3] - centre))
+    assert short - 0.02 < d <= short + 1e-3, d  # stopped near the fruit, never into it
+    b = 1 - t
+    bp = builder.kin.tcp(other_arm(scene.tomato_arm), q[6 * b: 6 * b + 6])[:3, 3]
+    assert np.linalg.norm(bp - np.asarray(scene.branch_point)) < 0.012  # the branch arm went all the way
+    with pytest.raises(ValueError):
+        ApproachController(hint_policy(), builder, centre, np.zeros(3), "left", q0, ApproachLimits(),
+                           SafetyLimits(), period=1 / 30, held="right", wait_short=short)
+
+
 @pytest.fixture(scope="module")
 def truss_frame():
     from sim.camera import CameraConfig, depth_to_mm16, render
@@ -216,7 +244,7 @@ def test_an_older_database_gains_the_truss_table_and_keeps_its_rows(tmp_path):
 
 def test_a_truss_harvest_on_the_rig_picks_and_brings_both_arms_home():
     """A one-fruit truss (a simple scene), `hold_first`: the tomato arm waits short of the fruit
-    while the branch is closed on, then takes it from a fresh look; the pick, the tomato arm to the bin
+    while the branch is closed on, then goes on to it, the one approach in two parts; the pick, the tomato arm to the bin
     alone, the next look (taken on the way to the bin, once the arm no longer hides the truss)
     finds nothing left, the branch arm lets go and comes home."""
     import dataclasses

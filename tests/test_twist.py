@@ -44,3 +44,31 @@ def test_the_rig_gripper_turns_as_far_as_the_controller_expects():
     from sim.truss import TWIST_RAD
 
     assert TWIST_RAD == DETACH_TURN_RAD
+
+
+def test_the_pads_swing_with_the_fruit_and_their_sweep_can_decide_the_way():
+    from controller.twist import PAD_HALF_M, clearance, pad_swing
+
+    jaw = np.array([0.0, 1.0, 0.0])  # the jaws close across the fruit, level
+    pads = pad_swing(FORWARD, jaw, FRUIT, R, 1)
+    assert pads.shape == (6, 6, 3)
+    pivot = FRUIT + np.array([0.0, 0.0, R + PIVOT_ABOVE_M])
+    start = np.array([FRUIT + side * (R + PAD_HALF_M[0]) * jaw + d * PAD_HALF_M[2] * FORWARD
+                      for side in (1, -1) for d in (-1, 0, 1)])
+    # each pad point stays as far from the pivot as it started: the pads turn with the wrist
+    assert np.allclose(np.linalg.norm(pads - pivot, axis=2), np.linalg.norm(start - pivot, axis=1)[None])
+    # a fruit above and ahead on the left that the fruit's swing passes by, but the leading pad's
+    # would meet (turning +1), and one on the right as near as the fruit's swing sees it
+    truss = [fruit_at(0.035, 0.085), fruit_at(-0.09)]
+    truss[0]["center"] = truss[0]["center"] + np.array([0.03, 0.0, 0.0])
+    assert twist_way(FORWARD, FRUIT, R, truss) == 1
+    assert twist_way(FORWARD, FRUIT, R, truss, jaw=jaw) == -1
+    assert clearance(pad_swing(FORWARD, jaw, FRUIT, R, 1).reshape(-1, 3), PAD_HALF_M[1], truss[:1]) < \
+        clearance(swing(FORWARD, FRUIT, R, 1), R, truss[:1])
+
+
+def test_the_rig_pads_are_the_ones_the_controller_expects():
+    from controller.twist import PAD_HALF_M
+    from sim.truss import JAW_PAD_HALF
+
+    assert tuple(JAW_PAD_HALF) == tuple(PAD_HALF_M)
