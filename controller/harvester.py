@@ -383,7 +383,7 @@ class Harvester:
         k = 0 if att.tomato_arm == "left" else 1
         tcp = self.kin.tcp(att.tomato_arm, q[6 * k: 6 * k + 6])
         way = twist_way(tcp[:3, 2], tcp[:3, 3], target.tomato_radius, target.details.get("truss_fruits", []),
-                        jaw=tcp[:3, 0])
+                        jaw=tcp[:3, 0], peduncle=target.details.get("peduncle_points"))
         att.phases["twist"] = way
         self._gripper(lambda: self.grippers.detach(timeout=self.cfg.timeouts["PICK"], twist=way))
 

@@ -28,6 +28,8 @@ SWING_POINTS = 6
 #: m: half the finger pad's thickness (along the jaw axis), height and depth (along the approach)
 #: (the end effector's datasheet; the rig's pads are the same, `sim.truss.JAW_PAD_HALF`)
 PAD_HALF_M = (0.004, 0.015, 0.02)
+#: m: a peduncle's radius, for the pads' clearance from it (the thickest, 15 mm across)
+PEDUNCLE_RADIUS_M = 0.0075
 UP = np.array([0.0, 0.0, 1.0])
 
 
@@ -66,20 +68,27 @@ def clearance(path: np.ndarray, radius: float, others: Iterable[dict]) -> float:
 
 
 def twist_way(approach: np.ndarray, fruit: np.ndarray, radius: float, truss: Iterable[dict],
-              jaw: np.ndarray | None = None) -> int:
+              jaw: np.ndarray | None = None, peduncle: np.ndarray | None = None) -> int:
     """+1 or -1: the way to turn the wrist (right hand about the `approach` axis, robot frame)
     that keeps the swing of the fruit at `fruit` (m, `radius` m), and with the `jaw` axis given
     its finger pads' too, farthest from the other fruits of `truss` ({"center", "radius"} m; the
-    held one, within half its radius, is left out); +1 when both ways are as clear."""
+    held one, within half its radius, is left out) and from the `peduncle` points (N × 3, m, as
+    the look saw them; a pad pushing the peduncle swings the whole truss); +1 when both ways are
+    as clear."""
     fruit = np.asarray(fruit, float)
     others = [f for f in truss if float(np.linalg.norm(np.asarray(f["center"], float) - fruit)) > radius / 2]
-    if not others:
+    stem = np.zeros((0, 3)) if peduncle is None or jaw is None else np.asarray(peduncle, float).reshape(-1, 3)
+    if not others and not len(stem):
         return 1
 
     def gap(way: int) -> float:
         g = clearance(swing(approach, fruit, radius, way), radius, others)
         if jaw is not None:
-            g = min(g, clearance(pad_swing(approach, jaw, fruit, radius, way).reshape(-1, 3), PAD_HALF_M[1], others))
+            pads = pad_swing(approach, jaw, fruit, radius, way).reshape(-1, 3)
+            g = min(g, clearance(pads, PAD_HALF_M[1], others))
+            if len(stem):
+                d = np.linalg.norm(pads[:, None, :] - stem[None, :, :], axis=2).min()
+                g = min(g, float(d) - PAD_HALF_M[1] - PEDUNCLE_RADIUS_M)
         return g
 
     plus, minus = gap(1), gap(-1)

@@ -72,3 +72,16 @@ def test_the_rig_pads_are_the_ones_the_controller_expects():
     from sim.truss import JAW_PAD_HALF
 
     assert tuple(JAW_PAD_HALF) == tuple(PAD_HALF_M)
+
+
+def test_the_pads_swing_away_from_the_peduncle_too():
+    from controller.harvester import PEDUNCLE_MAX_M
+    from controller.twist import PEDUNCLE_RADIUS_M
+
+    jaw = np.array([0.0, 1.0, 0.0])
+    stem = np.array([FRUIT + np.array([dx, 0.06, 0.0]) for dx in np.arange(-0.05, 0.051, 0.01)])
+    assert twist_way(FORWARD, FRUIT, R, [], jaw=jaw) == 1
+    assert twist_way(FORWARD, FRUIT, R, [], jaw=jaw, peduncle=stem) == -1  # on the left: turn right
+    assert twist_way(FORWARD, FRUIT, R, [], jaw=jaw, peduncle=stem * [1, -1, 1]) == 1
+    assert twist_way(FORWARD, FRUIT, R, [], peduncle=stem) == 1  # without the jaw axis, no pads to swing
+    assert PEDUNCLE_RADIUS_M == PEDUNCLE_MAX_M / 2
