@@ -92,7 +92,7 @@ class HarvestConfig:
     #: truss mode: take the next fruit's look on the way to the bin (controller/lookahead.py)
     look_ahead: bool = True
     #: truss mode: the tomato arm stops short of the first fruit until the branch is held, then
-    #: takes it from a fresh look (config `harvest.hold_first`; `TrussHarvester._reach`)
+    #: goes on to it (config `harvest.hold_first`; `TrussHarvester._reach`)
     hold_first: bool = False
     #: the goal hint goes around the plant the look's depth cloud shows (controller/route.py;
     #: config `harvest.route`; policies whose observation has the goal hint)

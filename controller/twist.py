@@ -77,18 +77,16 @@ def twist_way(approach: np.ndarray, fruit: np.ndarray, radius: float, truss: Ite
     as clear."""
     fruit = np.asarray(fruit, float)
     others = [f for f in truss if float(np.linalg.norm(np.asarray(f["center"], float) - fruit)) > radius / 2]
-    stem = np.zeros((0, 3)) if peduncle is None or jaw is None else np.asarray(peduncle, float).reshape(-1, 3)
-    if not others and not len(stem):
+    stem = [] if peduncle is None or jaw is None else \
+        [{"center": c, "radius": PEDUNCLE_RADIUS_M} for c in np.asarray(peduncle, float).reshape(-1, 3)]
+    if not others and not stem:
         return 1
 
     def gap(way: int) -> float:
         g = clearance(swing(approach, fruit, radius, way), radius, others)
         if jaw is not None:
-            pads = pad_swing(approach, jaw, fruit, radius, way).reshape(-1, 3)
-            g = min(g, clearance(pads, PAD_HALF_M[1], others))
-            if len(stem):
-                d = np.linalg.norm(pads[:, None, :] - stem[None, :, :], axis=2).min()
-                g = min(g, float(d) - PAD_HALF_M[1] - PEDUNCLE_RADIUS_M)
+            g = min(g, clearance(pad_swing(approach, jaw, fruit, radius, way).reshape(-1, 3), PAD_HALF_M[1],
+                                 others + stem))
         return g
 
     plus, minus = gap(1), gap(-1)

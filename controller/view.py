@@ -3,7 +3,8 @@
 The truss harvest takes its next look while the tomato arm is still on its way to the bin
 (`controller.lookahead`), but only once that arm no longer hides the truss: no link of the arm,
 padded, covers a point of the truss (a fruit, the hold, its peduncle), padded by a fruit's
-radius, in the image while lying nearer the camera than the truss's far side. Robot frame, m; pixels of the camera's image.
+radius, in the image while lying nearer the camera than the truss's far side. Robot frame, m;
+pixels of the camera's image.
 """
 
 from __future__ import annotations

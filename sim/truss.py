@@ -418,9 +418,7 @@ class TrussPhysics:
         if "leaf" in found:
             return "leaf", max(found.values())
         kind = max(found, key=lambda k: found[k])
-        # jaws close where both pads touch what they close on: closed to the rays' chord they press
-        # into it (a fruit is crushed off its stalk; the peduncle, clamped there, jolts the truss)
-        if kind.startswith("fruit:"):
+        if kind.startswith("fruit:"):  # jaws close on a fruit where they touch it (a stem is clamped)
             return kind, self._touch_width(gripper, sorted(parts[kind] | stacked))
         return kind, found[kind]
 
